@@ -1,0 +1,1 @@
+"""Metrics, offline runs, sweeps, tables and plots."""

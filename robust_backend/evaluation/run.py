@@ -1,0 +1,98 @@
+"""One offline trial: a stream of edges through the same Backend the node uses, then scores."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Dict, Mapping, Optional
+
+from ..edges import Pose
+from ..graph import Backend, BackendSettings
+from ..robust import State, make_mode
+from ..datasets.stream import Stream
+from .metrics import max_f_scores, precision_recall, rmse_xy
+
+# Modes whose weights are continuous: precision/recall at the max-F threshold, as the paper.
+CONTINUOUS_WEIGHT_MODES = {"sc"}
+
+
+@dataclass
+class TrialResult:
+    """One trial, as written by `evaluate --json` (one object per trial)."""
+
+    dataset: str
+    mode: str
+    outliers: int
+    policy: str
+    seed: int
+    poses: int
+    loop_closures: int
+    rmse_m: float
+    precision: float
+    recall: float
+    accepted: int
+    rejected: int
+    time_s: float
+    false_accepted: int = 0
+    true_rejected: int = 0
+    updates: int = 0
+    max_update_s: float = 0.0
+    dim: int = 2
+    group_size: int = 0
+    params: Dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class TrialOutput:
+    """A result plus the things a plot needs."""
+
+    result: TrialResult
+    poses: Dict[int, Pose]
+    backend: Backend
+
+
+def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Mapping[str, Any] | None = None,
+               ground_truth: Optional[Mapping[int, Pose]] = None, align: bool = False,
+               label: Optional[Dict[str, Any]] = None,
+               progress: Optional[Callable[[int, int], None]] = None) -> TrialOutput:
+    """Feed ``stream`` through a Backend in ``mode`` and score the final estimate."""
+    backend = Backend(make_mode(mode, settings.dim, params), settings)
+    start = time.perf_counter()
+    reports = []
+    total = len(stream.edges)
+    for n, edge in enumerate(stream.edges):
+        try:
+            backend.submit(edge)
+        except Exception:  # counted by the backend; a bad edge in a dataset must not stop a trial
+            pass
+        while (report := backend.step()) is not None:
+            reports.append(report)
+            if progress:
+                progress(n + 1, total)
+    reports.extend(backend.flush())
+    elapsed = time.perf_counter() - start
+    if progress:
+        progress(total, total)
+
+    poses = backend.poses()
+    false = stream.false_loop_closure_ordinals
+    decisions = backend.decisions
+    rejected = {i for i, d in decisions.items() if d.state is not State.ACCEPTED}
+    accepted = set(decisions) - rejected
+    if mode in CONTINUOUS_WEIGHT_MODES:
+        scores = max_f_scores({i: d.weight for i, d in decisions.items()}, false)
+    else:
+        scores = precision_recall(rejected, false)
+    rmse = rmse_xy(poses, ground_truth, align=align) if ground_truth else float("nan")
+    label = dict(label or {})
+    result = TrialResult(
+        dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),
+        policy=label.pop("policy", ""), seed=label.pop("seed", 0), poses=len(poses),
+        loop_closures=len(decisions), rmse_m=rmse, precision=scores.precision, recall=scores.recall,
+        accepted=len(accepted), rejected=len(rejected), time_s=elapsed,
+        false_accepted=len(accepted & false), true_rejected=len(rejected - false),
+        updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
+        dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
+    return TrialOutput(result, poses, backend)

@@ -1,0 +1,120 @@
+"""The interface every robust mode implements, and the keys the modes and the graph share.
+
+A robust mode answers three questions about loop closures (odometry is never its business):
+* which factors (and new variables, e.g. a switch) a loop closure adds to the graph;
+* which loop closures go into the graph now, and which leave it (only RRR ever removes any);
+* what it decides per loop closure: accepted / rejected / pending and a weight in [0, 1].
+"""
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from ..edges import Edge
+
+
+def pose_key(keyframe: int) -> int:
+    """GTSAM key of a keyframe's pose."""
+    return gtsam.symbol("x", keyframe)
+
+
+def aux_key(loop_closure: int) -> int:
+    """GTSAM key of a per-loop-closure auxiliary variable (e.g. SC's switch)."""
+    return gtsam.symbol("s", loop_closure)
+
+
+class State(enum.Enum):
+    PENDING = "pending"
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"
+
+
+@dataclass(frozen=True)
+class Decision:
+    state: State
+    weight: float  # in [0, 1]; 1 = fully trusted
+
+    @property
+    def accepted(self) -> bool:
+        return self.state is State.ACCEPTED
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    """A loop closure as the graph hands it to a mode: its arrival index and its edge."""
+
+    index: int
+    edge: Edge
+
+
+@dataclass
+class Selection:
+    """What goes into / leaves the graph in one update (by loop-closure index)."""
+
+    add: List[int] = field(default_factory=list)
+    remove: List[int] = field(default_factory=list)
+
+
+@dataclass
+class GraphView:
+    """Read-only facts a mode may need when it selects (RRR): the odometry and current estimate."""
+
+    odometry: Sequence[Edge]
+    estimate: gtsam.Values
+    loop_closures: Mapping[int, LoopClosure]
+    newest_keyframe: int
+
+
+class RobustMode(abc.ABC):
+    """Base class: default behaviour is 'every loop closure goes in at once, none ever leaves'."""
+
+    name: str = "base"
+    # True when a decision can change without the loop closure being touched (SC's switch
+    # moves with the estimate); the graph then re-decides every loop closure after an update.
+    decisions_follow_estimate: bool = False
+
+    def __init__(self, dim: int, params: Mapping[str, Any] | None = None) -> None:
+        self.dim = dim
+        self.params: Dict[str, Any] = dict(params or {})
+
+    @abc.abstractmethod
+    def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
+        """Factors for one loop closure and the initial values of any new variables they use."""
+
+    def select(self, new: Sequence[LoopClosure], view: GraphView) -> Selection:
+        """Which loop closures enter or leave the graph in this update."""
+        return Selection(add=[lc.index for lc in new])
+
+    @abc.abstractmethod
+    def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
+        """The decision on one loop closure under the current estimate."""
+
+    def refresh(self, estimate: gtsam.Values, in_graph: Sequence[int]) -> List[int]:
+        """Loop closures whose factors are stale under the new estimate and must be rebuilt.
+
+        iSAM2 re-linearises a factor only when its variables move past the threshold, so a
+        mode whose factor form depends on the estimate (MM's component choice) reports them
+        here after each update; the graph removes and re-adds them (calling :meth:`factors`)
+        until none is stale. Default: none.
+        """
+        return []
+
+
+def between_factor(edge: Edge, noise: gtsam.noiseModel.Base, source_key: int, target_key: int) -> gtsam.NonlinearFactor:
+    """The native GTSAM between factor of an edge (odometry and plain loop closures)."""
+    if edge.dim == 2:
+        return gtsam.BetweenFactorPose2(source_key, target_key, edge.measurement, noise)
+    return gtsam.BetweenFactorPose3(source_key, target_key, edge.measurement, noise)
+
+
+def gaussian_noise(information: np.ndarray) -> gtsam.noiseModel.Base:
+    """A Gaussian noise model from an information matrix (diagonal when it is diagonal: faster)."""
+    info = np.asarray(information, dtype=float)
+    if np.count_nonzero(info - np.diag(np.diagonal(info))) == 0:
+        return gtsam.noiseModel.Diagonal.Precisions(np.diagonal(info).copy())
+    return gtsam.noiseModel.Gaussian.Information(info)

@@ -1,0 +1,136 @@
+"""`evaluate`: run the incremental back-end offline over a dataset (or a bag) and score it.
+
+    evaluate --dataset manhattan --mode sc --outliers 100 --policy random --seed 1 --json out.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from typing import Any, Dict, List, Optional
+
+from ..graph import BackendSettings
+from ..robust import MODES
+
+
+def _value(text: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def parse_params(items: List[str]) -> Dict[str, Any]:
+    """`--param sc.xi=1.0 --param mm.scale=1e-7` -> {"sc.xi": 1.0, "mm.scale": 1e-7}."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"evaluate: --param wants KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        out[key.strip()] = _value(value.strip())
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--dataset", default="synthetic_grid",
+                     help="catalogue name (manhattan, ring, bicocca/0.500, ...), synthetic_grid / synthetic_ring, or a g2o/TORO/iSAM file")
+    p.add_argument("--ground-truth", help="ground-truth poses for a --dataset FILE")
+    p.add_argument("--data", help="datasets directory (default: $ROBUST_BACKEND_DATA, else ../shared/datasets)")
+    p.add_argument("--mode", action="append", help=f"robust mode, repeatable ({', '.join(sorted(MODES))}); default gauss")
+    p.add_argument("--outliers", type=int, default=0, help="number of false loop closures to inject")
+    p.add_argument("--policy", default="random", help="random | local | group | localgroup")
+    p.add_argument("--group-size", type=int, default=10)
+    p.add_argument("--perfect", action="store_true", help="injected outliers are exact identities")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dim", type=int, choices=(2, 3), help="default: the dataset's")
+    p.add_argument("--update-every", type=int, default=BackendSettings.update_every, help="keyframes per iSAM2 update")
+    p.add_argument("--relinearize-threshold", type=float, default=BackendSettings.relinearize_threshold)
+    p.add_argument("--relinearize-skip", type=int, default=BackendSettings.relinearize_skip)
+    p.add_argument("--extra-iterations", type=int, default=BackendSettings.extra_iterations)
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="mode parameter, e.g. sc.xi=1.0")
+    p.add_argument("--json", help="write the result(s) as JSON (one object, or a list for several modes)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def _progress(label: str, quiet: bool):
+    if quiet:
+        return None
+    state = {"last": -1}
+
+    def show(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if pct != state["last"]:
+            state["last"] = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{label:<24} [{bar:<25}] {pct:3d}% ({done}/{total} edges)")
+            if done >= total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return show
+
+
+def print_table(results: List[Dict[str, Any]]) -> None:
+    cols = [("dataset", "{}"), ("mode", "{}"), ("outliers", "{}"), ("policy", "{}"), ("seed", "{}"),
+            ("poses", "{}"), ("loop_closures", "{}"), ("rmse_m", "{:.3f}"), ("precision", "{:.4f}"),
+            ("recall", "{:.4f}"), ("accepted", "{}"), ("rejected", "{}"), ("time_s", "{:.1f}")]
+    rows = [[fmt.format(r[c]) if not (isinstance(r[c], float) and math.isnan(r[c])) else "nan" for c, fmt in cols]
+            for r in results]
+    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, (c, _) in enumerate(cols)]
+    print("  ".join(c.ljust(w) for (c, _), w in zip(cols, widths)))
+    for row in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
+
+
+def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
+    from ..datasets.catalogue import DatasetNotFound
+    from ..datasets.stream import robot_stream
+    from ..evaluation.run import run_stream
+    from ..evaluation.sources import load_dataset, with_outliers
+
+    modes = args.mode or ["gauss"]
+    for m in modes:
+        if m not in MODES:
+            raise SystemExit(f"evaluate: unknown mode {m!r}; known: {', '.join(sorted(MODES))}")
+    try:
+        dataset = load_dataset(args.dataset, args.data, args.ground_truth)
+    except DatasetNotFound as err:
+        raise SystemExit(f"evaluate: {err}")
+    dataset = with_outliers(dataset, args.outliers, args.policy, args.group_size, args.perfect, args.seed)
+    stream = robot_stream(dataset)
+    params = parse_params(args.param)
+    settings = BackendSettings(dim=args.dim or dataset.dim, update_every=args.update_every,
+                               relinearize_threshold=args.relinearize_threshold,
+                               relinearize_skip=args.relinearize_skip, extra_iterations=args.extra_iterations)
+    results = []
+    for mode in modes:
+        label = {"dataset": dataset.name, "outliers": args.outliers, "policy": args.policy if args.outliers else "",
+                 "seed": args.seed, "group_size": args.group_size if "group" in args.policy else 0}
+        out = run_stream(stream, mode, settings, params, dataset.ground_truth,
+                         align=not dataset.ground_truth_in_graph_frame, label=label,
+                         progress=_progress(f"{dataset.name}/{mode}", args.quiet))
+        results.append(out.result.to_dict())
+    return results
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    results = run(args)
+    print_table(results)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results[0] if len(results) == 1 else results, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
