@@ -61,19 +61,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _progress(label: str, quiet: bool):
+    """A progress bar on a terminal; a line every 25 % when stderr is a file or a pipe."""
     if quiet:
         return None
+    tty = sys.stderr.isatty()
+    step = 1 if tty else 25
     state = {"last": -1}
 
     def show(done: int, total: int) -> None:
         pct = int(100 * done / max(total, 1))
-        if pct != state["last"]:
-            state["last"] = pct
-            bar = "#" * (pct // 4)
-            sys.stderr.write(f"\r{label:<24} [{bar:<25}] {pct:3d}% ({done}/{total} edges)")
-            if done >= total:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
+        if pct // step == state["last"] // step and pct < 100:
+            return
+        if pct == state["last"]:
+            return
+        state["last"] = pct
+        bar = "#" * (pct // 4)
+        end = "" if tty and done < total else "\n"
+        start = "\r" if tty else ""
+        sys.stderr.write(f"{start}{label:<24} [{bar:<25}] {pct:3d}% ({done}/{total} edges){end}")
+        sys.stderr.flush()
 
     return show
 
