@@ -19,9 +19,13 @@ import gtsam
 import numpy as np
 
 from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
-from .robust.base import Decision, GraphView, LoopClosure, RobustMode, State, between_factor, gaussian_noise, pose_key
+from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
+                          gaussian_noise, pose_key)
 
 log = logging.getLogger(__name__)
+
+# Bound on the end-of-stream rounds of a mode's finish() (each round is one iSAM2 update).
+MAX_FINISH_ROUNDS = 10000
 
 # Reasons an edge is refused; each is a counter in the diagnostics.
 REJECT_REASONS = (
@@ -89,16 +93,22 @@ class Backend:
         params.setRelinearizeThreshold(self.settings.relinearize_threshold)
         params.relinearizeSkip = self.settings.relinearize_skip
         self.isam = gtsam.ISAM2(params)
+        # Keep a Python wrapper of iSAM2's own linearisation point alive: pybind11 passes the
+        # `const Values&` of a Python factor's (gtsam.CustomFactor, SC) callback by *copy* unless
+        # that C++ object already has a Python wrapper, i.e. it would copy the whole estimate on
+        # every relinearisation (milliseconds each on Manhattan; SC ran 7x slower than gauss).
+        self._theta_ref = self.isam.getLinearizationPoint()
         self.keyframe_ordinal: Dict[int, int] = {}  # keyframe id -> creation order (0 = first)
         self.keyframe_stamp: Dict[int, float] = {}
         self.newest_keyframe: Optional[int] = None
         self.odometry: List[Edge] = []
         self.loop_closures: Dict[int, LoopClosure] = {}
         self._seen: set = set()
-        self._queue: List[Tuple[int, Edge]] = []
+        # (group, edge, loop closure or None), in arrival order
+        self._queue: List[Tuple[int, Edge, Optional[LoopClosure]]] = []
         self._next_group = 0
         self._estimate = gtsam.Values()
-        self._poses: Dict[int, Pose] = {}
+        self._poses: Optional[Dict[int, Pose]] = {}  # None = stale, read from the estimate on demand
         self._lc_factor_indices: Dict[int, List[int]] = {}
         self._in_graph: set = set()
         self.decisions: Dict[int, Decision] = {}
@@ -157,7 +167,7 @@ class Backend:
         if edge.target not in self.keyframe_ordinal:
             self._create_keyframe(edge.target, edge.stamp)
         group = self._group_of(edge.target)
-        self._queue.append((group, edge))
+        self._queue.append((group, edge, None))
         return None
 
     def _submit_loop_closure(self, edge: Edge) -> int:
@@ -165,11 +175,12 @@ class Backend:
             if k not in self.keyframe_ordinal:
                 raise self._unknown(k)
         index = len(self.loop_closures)
-        self.loop_closures[index] = LoopClosure(index, edge)
+        lc = LoopClosure(index, edge)
+        self.loop_closures[index] = lc
         self.decisions[index] = Decision(State.PENDING, 0.0)
         newer = max(edge.source, edge.target, key=self.keyframe_ordinal.__getitem__)
         group = max(self._group_of(newer), self._next_group)
-        self._queue.append((group, edge))
+        self._queue.append((group, edge, lc))
         return index
 
     def _create_keyframe(self, keyframe: int, stamp: float) -> None:
@@ -190,8 +201,7 @@ class Backend:
         """Queued groups that are known to be complete (a later group has started)."""
         if not self._queue:
             return 0
-        last = self._queue[-1][0]
-        return len({g for g, _ in self._queue if g < last})
+        return self._queue[-1][0] - self._queue[0][0]
 
     def step(self) -> Optional[UpdateReport]:
         """Fold the oldest complete group into iSAM2; None when no group is complete."""
@@ -204,6 +214,7 @@ class Backend:
         reports = []
         while self._queue:
             reports.append(self._update(self._queue[0][0]))
+        reports.extend(self._finish_mode())
         return reports
 
     def run(self, edges) -> List[UpdateReport]:
@@ -221,8 +232,8 @@ class Backend:
 
     def _update(self, group: int) -> UpdateReport:
         start = time.perf_counter()
-        batch = [e for g, e in self._queue if g == group]
-        self._queue = [(g, e) for g, e in self._queue if g != group]
+        batch = [entry for entry in self._queue if entry[0] == group]
+        self._queue = [entry for entry in self._queue if entry[0] != group]
         self._next_group = group + 1
 
         graph = gtsam.NonlinearFactorGraph()
@@ -230,15 +241,39 @@ class Backend:
         new_poses: Dict[int, Pose] = {}
         keyframes = 0
         new_lcs: List[LoopClosure] = []
-        lc_index = {id(lc.edge): lc for lc in self.loop_closures.values()}
-        for edge in batch:
-            if edge.kind is EdgeKind.ODOMETRY:
+        for _, edge, lc in batch:
+            if lc is None:
                 keyframes += self._add_odometry(edge, graph, values, new_poses)
             else:
-                new_lcs.append(lc_index[id(edge)])
+                new_lcs.append(lc)
 
         view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
         selection = self.mode.select(new_lcs, view)
+        changed = self._apply(graph, values, selection, [lc.index for lc in new_lcs])
+        self.updates += 1
+        self.odometry.extend(edge for _, edge, lc in batch if lc is None)
+        return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
+                            time.perf_counter() - start, changed)
+
+    def _finish_mode(self) -> List[UpdateReport]:
+        """End of a stream: apply what the mode still has to decide (RRR's open clusters), one
+        selection per round, until it has nothing left (or MAX_FINISH_ROUNDS)."""
+        reports = []
+        for _ in range(MAX_FINISH_ROUNDS):
+            start = time.perf_counter()
+            view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
+            selection = self.mode.finish(view)
+            if selection.empty():
+                break
+            changed = self._apply(gtsam.NonlinearFactorGraph(), gtsam.Values(), selection, [])
+            self.updates += 1
+            reports.append(UpdateReport(self._next_group, 0, len(selection.add), len(selection.remove),
+                                        time.perf_counter() - start, changed))
+        return reports
+
+    def _apply(self, graph, values, selection: Selection, touched: List[int]) -> List[int]:
+        """One iSAM2 update: the group's new factors plus the selection's loop closures in, the
+        removed ones out; then re-decide what was touched. Returns the changed decisions."""
         factor_owner: List[Optional[int]] = [None] * graph.size()
         for index in selection.add:
             lc = self.loop_closures[index]
@@ -260,18 +295,14 @@ class Backend:
                 self.isam.update()
         self._estimate = self.isam.calculateEstimate()
         self._refresh_mode()
-        self._poses = self._read_poses(self._estimate)
-        changed = self._update_decisions([lc.index for lc in new_lcs] + list(selection.add) + list(selection.remove))
-        self.updates += 1
-        self.odometry.extend(e for e in batch if e.kind is EdgeKind.ODOMETRY)
-        return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
-                            time.perf_counter() - start, changed)
+        self._poses = None
+        return self._update_decisions(touched + list(selection.add) + list(selection.remove) + list(selection.decided))
 
     def _add_odometry(self, edge: Edge, graph, values, new_poses: Dict[int, Pose]) -> int:
         """Odometry factor, and the new keyframe's initial guess composed from its source."""
         created = 0
         for keyframe in (edge.source, edge.target):
-            if keyframe in self._poses or keyframe in new_poses:
+            if keyframe in new_poses or self._estimate.exists(pose_key(keyframe)):
                 continue
             if keyframe == edge.source:  # only the very first keyframe: anchor it
                 pose = self._identity()
@@ -279,7 +310,7 @@ class Backend:
                 graph.add(gtsam.PriorFactorPose2(pose_key(keyframe), pose, noise) if self.dim == 2
                           else gtsam.PriorFactorPose3(pose_key(keyframe), pose, noise))
             else:
-                source_pose = new_poses.get(edge.source, self._poses.get(edge.source))
+                source_pose = new_poses.get(edge.source) or self._read_pose(edge.source)
                 pose = source_pose.compose(edge.measurement)
             new_poses[keyframe] = pose
             values.insert(pose_key(keyframe), pose)
@@ -315,6 +346,10 @@ class Backend:
             self._record_factor_indices(result, owners)
             self._estimate = self.isam.calculateEstimate()
 
+    def _read_pose(self, keyframe: int) -> Pose:
+        key = pose_key(keyframe)
+        return self._estimate.atPose2(key) if self.dim == 2 else self._estimate.atPose3(key)
+
     def _read_poses(self, estimate: gtsam.Values) -> Dict[int, Pose]:
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         return {k: read(pose_key(k)) for k in self.keyframe_ordinal if estimate.exists(pose_key(k))}
@@ -335,6 +370,8 @@ class Backend:
     # -------------------------------------------------------------- answers
     def poses(self) -> Dict[int, Pose]:
         """The current estimate of every keyframe folded into iSAM2."""
+        if self._poses is None:
+            self._poses = self._read_poses(self._estimate)
         return dict(self._poses)
 
     def estimate(self) -> gtsam.Values:

@@ -28,6 +28,17 @@ def rmse_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], alig
     return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
 
 
+def aligned_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
+    """(ids, estimate xy aligned onto the ground truth, ground truth xy) over the shared
+    keyframes: the trajectory :func:`rmse_xy` scores with ``align=True``, for plots."""
+    ids = sorted(set(estimate) & set(ground_truth))
+    est = np.array([pose_xy(estimate[i]) for i in ids]).reshape(-1, 2)
+    gt = np.array([pose_xy(ground_truth[i]) for i in ids]).reshape(-1, 2)
+    if len(ids) >= 2:
+        est = _align(est, gt, estimate, ground_truth, ids)
+    return ids, est, gt
+
+
 def _align(est: np.ndarray, gt: np.ndarray, estimate, ground_truth, ids) -> np.ndarray:
     first = estimate[ids[0]]
     if isinstance(first, gtsam.Pose3):

@@ -4,9 +4,19 @@ from __future__ import annotations
 from typing import Any, Callable, Dict, Mapping
 
 from .base import Decision, LoopClosure, RobustMode, Selection, State
+from .dcs import DynamicCovarianceScalingMode
 from .gauss import GaussMode
+from .mm import MaxMixtureMode
+from .rrr import RRRMode
+from .sc import SwitchableConstraintsMode
 
-MODES: Dict[str, Callable[..., RobustMode]] = {"gauss": GaussMode}
+MODES: Dict[str, Callable[..., RobustMode]] = {
+    "gauss": GaussMode,
+    "sc": SwitchableConstraintsMode,
+    "mm": MaxMixtureMode,
+    "dcs": DynamicCovarianceScalingMode,
+    "rrr": RRRMode,
+}
 
 
 def make_mode(name: str, dim: int, params: Mapping[str, Any] | None = None) -> RobustMode:

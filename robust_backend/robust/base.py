@@ -58,6 +58,12 @@ class Selection:
 
     add: List[int] = field(default_factory=list)
     remove: List[int] = field(default_factory=list)
+    # decisions that changed without entering or leaving the graph (RRR rejecting a loop
+    # closure it held back); the graph re-decides them so the change is reported
+    decided: List[int] = field(default_factory=list)
+
+    def empty(self) -> bool:
+        return not (self.add or self.remove or self.decided)
 
 
 @dataclass
@@ -93,6 +99,12 @@ class RobustMode(abc.ABC):
     @abc.abstractmethod
     def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
         """The decision on one loop closure under the current estimate."""
+
+    def finish(self, view: GraphView) -> Selection:
+        """End of the stream (flush): a last selection for loop closures the mode still holds
+        (RRR's clusters that are still open). The graph applies it and asks again until it is
+        empty. Default: nothing held."""
+        return Selection()
 
     def refresh(self, estimate: gtsam.Values, in_graph: Sequence[int]) -> List[int]:
         """Loop closures whose factors are stale under the new estimate and must be rebuilt.

@@ -1,0 +1,82 @@
+"""Each robust mode's total time as a ratio to `gauss` on the same data, in the same run.
+
+For every dataset: load it from the catalogue, inject ``--outliers`` false loop closures
+(``--policy``, ``--seed``), stream it as a robot would and run each mode through the same Backend
+and settings; ``gauss`` always runs (it is the denominator). With ``--repeat N`` the modes run N
+times, interleaved (gauss, sc, mm, ..., gauss, sc, mm, ...) so that a change in machine load hits
+them alike, and each mode's fastest time is used. Prints one JSON object:
+
+    {"settings": {...}, "results": {"manhattan": {"gauss": {"time_s": .., "ratio_to_gauss": 1.0,
+      "rmse_m": .., "precision": .., "recall": .., ...}, "sc": {...}}, ...}}
+
+    python benchmarks/modes_speed.py [--datasets manhattan city10000] [--modes gauss sc mm dcs]
+                                     [--outliers 1000] [--policy random] [--seed 1] [--repeat 1]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+from robust_backend.datasets.catalogue import load
+from robust_backend.datasets.outliers import inject
+from robust_backend.datasets.stream import robot_stream
+from robust_backend.evaluation.run import run_stream
+from robust_backend.graph import BackendSettings
+from robust_backend.robust import MODES
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--datasets", nargs="+", default=["manhattan", "city10000"])
+    p.add_argument("--modes", nargs="+", default=["gauss", "sc", "mm", "dcs"])
+    p.add_argument("--outliers", type=int, default=1000)
+    p.add_argument("--policy", default="random")
+    p.add_argument("--group-size", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--data", help="datasets directory (default: the catalogue's)")
+    p.add_argument("--update-every", type=int, default=BackendSettings.update_every)
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="mode parameter, e.g. mm.scale=1e-7")
+    args = p.parse_args(argv)
+
+    modes = ["gauss"] + [m for m in args.modes if m != "gauss"]
+    for m in modes:
+        if m not in MODES:
+            p.error(f"unknown mode {m!r}; known: {', '.join(sorted(MODES))}")
+    from robust_backend.tools.evaluate import parse_params
+
+    params = parse_params(args.param)
+    results = {}
+    for name in args.datasets:
+        dataset = load(name, args.data)
+        if args.outliers:
+            dataset = inject(dataset, args.outliers, args.policy, group_size=args.group_size, seed=args.seed)
+        stream = robot_stream(dataset)
+        settings = BackendSettings(dim=dataset.dim, update_every=args.update_every)
+        best = {}
+        for _ in range(args.repeat):
+            for mode in modes:
+                out = run_stream(stream, mode, settings, params, dataset.ground_truth,
+                                 align=not dataset.ground_truth_in_graph_frame)
+                r = out.result
+                print(f"{name} {mode}: {r.time_s:.1f} s, RMSE {r.rmse_m:.3f} m", file=sys.stderr, flush=True)
+                if mode not in best or r.time_s < best[mode].time_s:
+                    best[mode] = r
+        gauss_time = best["gauss"].time_s
+        results[name] = {
+            mode: {"time_s": round(r.time_s, 3), "ratio_to_gauss": round(r.time_s / gauss_time, 3),
+                   "rmse_m": round(r.rmse_m, 4), "precision": round(r.precision, 4), "recall": round(r.recall, 4),
+                   "accepted": r.accepted, "rejected": r.rejected, "false_accepted": r.false_accepted,
+                   "true_rejected": r.true_rejected, "updates": r.updates, "max_update_s": round(r.max_update_s, 3)}
+            for mode, r in best.items()}
+    print(json.dumps({"settings": {**dataclasses.asdict(BackendSettings(update_every=args.update_every)),
+                                   "outliers": args.outliers, "policy": args.policy, "seed": args.seed,
+                                   "repeat": args.repeat, "params": params},
+                      "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

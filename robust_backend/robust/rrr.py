@@ -1,0 +1,661 @@
+"""`rrr`: Realizing, Reversing, Recovering (Latif, Cadena & Neira, RSS 2012 / IJRR 2013), incremental.
+
+RRR never touches the solver's cost function: it decides which loop closures go into the graph.
+Loop closures are grouped into clusters as they arrive; a cluster is tested once it is closed:
+
+* **intra-cluster**: odometry + the cluster alone, solved from odometry (batch Gauss-Newton, a few
+  iterations, as RRR does). The whole cluster is rejected when the total chi2 exceeds its bound;
+  otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good.
+* **inter-cluster**: the surviving links, jointly with the accepted clusters. Accepted when the
+  joint chi2 tests pass; otherwise the cluster with the worst consistency is dropped and the rest
+  tested again. The worst may be an already accepted cluster (it is then revoked: "reversing");
+  rejected clusters are tested again once the accepted set has changed and the live estimate has
+  moved towards them ("recovering").
+
+Work per update is bounded (``rrr.max_clusters_per_update``, ``rrr.max_solves_per_update``); the
+joint solve covers only the part of the graph that the candidates can influence (see
+:func:`components`), starting from the live iSAM2 estimate. Clusters still open when the stream
+ends are tested by :meth:`RRRMode.finish`, which the graph calls at flush.
+
+Conventions taken from the RRR code (github.com/ylatif/rrr, 2012): chi2 values are ``r^T Omega r``
+(twice GTSAM's factor error); a single link is tested with ``d - 1`` degrees of freedom and a set
+of ``n`` edges with ``d * n - 1`` (``d`` = 3 in SE(2), 6 in SE(3)); a cluster's total is the chi2 of
+all odometry edges plus its links. The cluster window is ``10 s * odometry_rate /
+place_recognition_rate`` keyframes (RRR's ``clusteringThreshold``; rate 0 -> every loop closure is
+its own cluster).
+"""
+from __future__ import annotations
+
+import enum
+import functools
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+import gtsam
+
+from ..edges import Edge, Pose, tangent_dim
+from . import params as P
+from .base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
+                   gaussian_noise, pose_key)
+
+log = logging.getLogger(__name__)
+
+#: The time span RRR's clustering threshold stands for (``t_g`` in the RRR code).
+CLUSTER_SECONDS = 10.0
+
+DEFAULTS: Dict[str, Any] = {
+    "rrr.cluster_window": -1,  # keyframes; < 0: derived from the two rates below
+    "rrr.odometry_rate": 5.0,  # Hz, Table II (real datasets; 0 for Manhattan, Ring, RingCity)
+    "rrr.place_recognition_rate": 1.0,  # Hz, Table II
+    "rrr.chi2_quantile": 0.95,
+    "rrr.intra_iterations": 4,  # Gauss-Newton iterations of the intra-cluster solve
+    "rrr.joint_iterations": 4,  # ... of the inter-cluster (joint) solve
+    "rrr.joint_per_cluster": True,  # joint test also bounds each cluster's own error
+    "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
+    "rrr.max_solves_per_update": 4,  # joint solves per update
+    "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
+}
+
+
+def _integer(key: str, value: Any, low: int) -> int:
+    x = P.number(key, value)
+    if x != int(x) or x < low:
+        raise ValueError(f"parameter {key}: must be an integer >= {low}, got {value!r}")
+    return int(x)
+
+
+def _boolean(key: str, value: Any) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "1", "yes"):
+        return True
+    if text in ("false", "0", "no"):
+        return False
+    raise ValueError(f"parameter {key}: expected true/false, got {value!r}")
+
+
+_VALIDATORS = {
+    "rrr.cluster_window": lambda k, v: _integer(k, v, -1),
+    "rrr.odometry_rate": lambda k, v: P.number(k, v, low=0.0),
+    "rrr.place_recognition_rate": lambda k, v: P.number(k, v, low=0.0, low_open=True),
+    "rrr.chi2_quantile": lambda k, v: P.number(k, v, low=0.0, high=1.0, low_open=True, high_open=True),
+    "rrr.intra_iterations": lambda k, v: _integer(k, v, 1),
+    "rrr.joint_iterations": lambda k, v: _integer(k, v, 1),
+    "rrr.joint_per_cluster": _boolean,
+    "rrr.max_clusters_per_update": lambda k, v: _integer(k, v, 1),
+    "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
+    "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
+}
+
+
+def cluster_window(odometry_rate: float, place_recognition_rate: float) -> int:
+    """RRR's clustering threshold in keyframes: the keyframes of 10 s of odometry per place
+    recognition period (``int(10 * odometryRate / placeRecognitionRate)`` in the RRR code)."""
+    return int(CLUSTER_SECONDS * odometry_rate / place_recognition_rate)
+
+
+# --------------------------------------------------------------------------------- chi2 bounds
+def _gamma_p(a: float, x: float) -> float:
+    """Regularised lower incomplete gamma P(a, x): series below a + 1, continued fraction above."""
+    if x <= 0.0:
+        return 0.0
+    log_front = -x + a * math.log(x) - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        n = a
+        for _ in range(100000):
+            n += 1.0
+            term *= x / n
+            total += term
+            if abs(term) < abs(total) * 1e-16:
+                break
+        return min(1.0, total * math.exp(log_front))
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c, d = 1.0 / tiny, 1.0 / b
+    h = d
+    for i in range(1, 100000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        delta = d * c
+        h *= delta
+        if abs(delta - 1.0) < 1e-16:
+            break
+    return max(0.0, 1.0 - math.exp(log_front) * h)
+
+
+def chi2_cdf(x: float, dof: float) -> float:
+    return _gamma_p(0.5 * dof, 0.5 * x)
+
+
+@functools.lru_cache(maxsize=64)
+def normal_quantile(p: float) -> float:
+    """z with Phi(z) = p, by bisection on erfc."""
+    lo, hi = -40.0, 40.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+#: Above this many degrees of freedom the Wilson-Hilferty cube-root normal approximation is used
+#: (relative error < 1e-5 there; the exact bisection costs milliseconds at such dof).
+WILSON_HILFERTY_DOF = 1000
+
+
+@functools.lru_cache(maxsize=100000)
+def chi2_quantile(p: float, dof: int) -> float:
+    """x with P(chi2_dof <= x) = p: bisection on the exact CDF (no scipy here), or
+    Wilson-Hilferty for large dof."""
+    if not 0.0 < p < 1.0 or dof <= 0:
+        raise ValueError(f"chi2 quantile needs 0 < p < 1 and dof > 0, got p={p}, dof={dof}")
+    if dof > WILSON_HILFERTY_DOF:
+        h = 2.0 / (9.0 * dof)
+        return dof * (1.0 - h + normal_quantile(p) * math.sqrt(h)) ** 3
+    lo, hi = 0.0, dof + 10.0 * math.sqrt(2.0 * dof) + 10.0
+    while chi2_cdf(hi, dof) < p:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_cdf(mid, dof) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+# ----------------------------------------------------------------------------------- clusters
+class ClusterState(enum.Enum):
+    OPEN = "open"  # may still grow
+    CLOSED = "closed"  # waiting for the intra-cluster test
+    CANDIDATE = "candidate"  # passed intra, waiting for the joint test
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"  # failed the joint test (or revoked): may be recovered
+    DEAD = "dead"  # failed the intra-cluster test: final
+
+
+@dataclass
+class Cluster:
+    """Loop closures between the same two stretches of trajectory (ordinals, not keyframe ids)."""
+
+    id: int
+    members: List[int]
+    newer_lo: int
+    newer_hi: int
+    older_lo: int
+    older_hi: int
+    last_newer: int
+    state: ClusterState = ClusterState.OPEN
+    good: List[int] = field(default_factory=list)  # members that passed the per-link test
+    tested_version: int = -1  # accepted-set version at its last joint test
+    tested_chi2: float = math.inf  # its chi2 at the live estimate when last tested
+
+
+def range_distance(value: int, lo: int, hi: int) -> int:
+    """Keyframes from ``value`` to the range [lo, hi] (0 inside)."""
+    return max(lo - value, 0, value - hi)
+
+
+def components(intervals: Sequence[Tuple[int, int]], wanted: Iterable[int]) -> List[List[int]]:
+    """Indices of ``intervals`` (odometry spans ``(lo, hi)`` of clusters) grouped into the pieces of
+    the graph they make, keeping only the pieces that hold one of ``wanted``.
+
+    An odometry edge that no loop spans is a bridge: the least-squares problem splits there, so a
+    joint test needs only the pieces the candidates are in (two spans overlap when they share an
+    odometry edge; a shared pose alone is a cut vertex, which also splits the problem).
+    """
+    order = sorted(range(len(intervals)), key=lambda i: intervals[i])
+    pieces: List[List[int]] = []
+    reach = -math.inf
+    for i in order:
+        lo, hi = intervals[i]
+        if not pieces or lo >= reach:
+            pieces.append([i])
+            reach = hi
+        else:
+            pieces[-1].append(i)
+            reach = max(reach, hi)
+    wanted = set(wanted)
+    return [p for p in pieces if wanted.intersection(p)]
+
+
+@dataclass
+class JointResult:
+    """One joint solve: each cluster's chi2 (sum over its links) and the tests' outcome."""
+
+    errors: Dict[int, float]
+    links: Dict[int, int]
+    piece: Dict[int, int]  # which piece of the graph each cluster was solved in
+    total: float
+    ok: bool
+
+
+class RRRMode(RobustMode):
+    name = "rrr"
+
+    def __init__(self, dim: int, params: Mapping[str, Any] | None = None) -> None:
+        super().__init__(dim, params)
+        cfg = P.read("rrr", params, DEFAULTS, _VALIDATORS)
+        self.config = cfg
+        window = cfg["rrr.cluster_window"]
+        if window < 0:
+            window = cluster_window(cfg["rrr.odometry_rate"], cfg["rrr.place_recognition_rate"])
+        self.window: int = window
+        self.quantile: float = cfg["rrr.chi2_quantile"]
+        self.dof = tangent_dim(dim)
+        self.link_bound = chi2_quantile(self.quantile, self.dof - 1)
+        # odometry, indexed by ordinal (creation order) of the keyframe it creates
+        self._ordinal: Dict[int, int] = {}
+        self._keyframes: List[int] = []
+        self._odometry: List[Optional[gtsam.NonlinearFactor]] = []
+        self._dead_reckoning: List[Pose] = []
+        self._odometry_seen = 0
+        # loop closures and clusters
+        self._lcs: Dict[int, LoopClosure] = {}
+        self._ends: Dict[int, Tuple[int, int]] = {}  # lc -> (older, newer) ordinals
+        self._lc_factor: Dict[int, gtsam.NonlinearFactor] = {}
+        self._unclustered: List[LoopClosure] = []
+        self._cluster_of: Dict[int, int] = {}
+        self._state: Dict[int, State] = {}
+        self.clusters: List[Cluster] = []
+        self._open: List[int] = []
+        self._closed: List[int] = []  # FIFO waiting for the intra test
+        self._candidates: List[int] = []  # FIFO waiting for the joint test
+        self._accepted: List[int] = []
+        self._version = 0  # bumped whenever the accepted set changes
+        self._in_graph: set = set()
+        self._changed: set = set()  # loop closures whose state changed since the last selection
+        self.stats: Dict[str, int] = {"intra_tests": 0, "joint_solves": 0, "revoked": 0, "recovered": 0}
+
+    # ------------------------------------------------------------------ RobustMode interface
+    def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
+        e = lc.edge
+        return [between_factor(e, noise, pose_key(e.source), pose_key(e.target))], gtsam.Values()
+
+    def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
+        state = self._state.get(lc.index, State.PENDING)
+        if state is State.ACCEPTED and in_graph:
+            return Decision(State.ACCEPTED, 1.0)
+        if state is State.REJECTED:
+            return Decision(State.REJECTED, 0.0)
+        return Decision(State.PENDING, 0.0)
+
+    def select(self, new: Sequence[LoopClosure], view: GraphView) -> Selection:
+        """Cluster the new loop closures, close clusters whose window has passed, test (bounded)."""
+        self._sync(view)
+        self._unclustered.extend(new)
+        self._cluster_pending()
+        self._close(self._newest())
+        return self._work(view, bounded=True)
+
+    def finish(self, view: GraphView) -> Selection:
+        """End of the stream: close every open cluster and test until a decision changes or no
+        work is left (the graph calls this again after applying each non-empty selection)."""
+        self._sync(view)
+        self._cluster_pending()
+        self._close(math.inf)
+        while self._closed or self._candidates:
+            selection = self._work(view, bounded=False)
+            if selection.add or selection.remove or selection.decided:
+                return selection
+        return self._work(view, bounded=False)
+
+    def cluster_of(self, lc_index: int) -> int:
+        """Cluster id of a loop closure (-1 while it waits for its keyframes' odometry)."""
+        return self._cluster_of.get(lc_index, -1)
+
+    def state_of(self, lc_index: int) -> State:
+        return self._state.get(lc_index, State.PENDING)
+
+    # ----------------------------------------------------------------------------- odometry
+    def _sync(self, view: GraphView) -> None:
+        """Take the odometry the graph has folded in since the last call (creation order)."""
+        odometry = view.odometry
+        for edge in odometry[self._odometry_seen:]:
+            self._add_odometry(edge)
+        self._odometry_seen = len(odometry)
+
+    def _add_odometry(self, edge: Edge) -> None:
+        if not self._keyframes:
+            self._new_keyframe(edge.source, None, gtsam.Pose2() if self.dim == 2 else gtsam.Pose3())
+        if edge.target in self._ordinal or edge.source not in self._ordinal:
+            log.debug("rrr: odometry %s->%s does not create a keyframe; not used in tests", edge.source, edge.target)
+            return
+        factor = between_factor(edge, gaussian_noise(edge.information), pose_key(edge.source), pose_key(edge.target))
+        source_pose = self._dead_reckoning[self._ordinal[edge.source]]
+        self._new_keyframe(edge.target, factor, source_pose.compose(edge.measurement))
+
+    def _new_keyframe(self, keyframe: int, factor: Optional[gtsam.NonlinearFactor], pose: Pose) -> None:
+        self._ordinal[keyframe] = len(self._keyframes)
+        self._keyframes.append(keyframe)
+        self._odometry.append(factor)
+        self._dead_reckoning.append(pose)
+
+    def _newest(self) -> int:
+        return len(self._keyframes) - 1
+
+    def _odometry_count(self) -> int:
+        return max(0, len(self._keyframes) - 1)
+
+    # --------------------------------------------------------------------------- clustering
+    def _cluster_pending(self) -> None:
+        """Cluster loop closures, in arrival order, once both their keyframes have odometry."""
+        waiting = []
+        for lc in self._unclustered:
+            if lc.edge.source in self._ordinal and lc.edge.target in self._ordinal and not waiting:
+                self._assign(lc)
+            else:
+                waiting.append(lc)
+        self._unclustered = waiting
+
+    def _assign(self, lc: LoopClosure) -> None:
+        a, b = self._ordinal[lc.edge.source], self._ordinal[lc.edge.target]
+        older, newer = min(a, b), max(a, b)
+        self._lcs[lc.index] = lc
+        self._ends[lc.index] = (older, newer)
+        self._state[lc.index] = State.PENDING
+        e = lc.edge
+        self._lc_factor[lc.index] = between_factor(e, gaussian_noise(e.information), pose_key(e.source), pose_key(e.target))
+        cluster = self._joinable(older, newer)
+        if cluster is None:
+            cluster = Cluster(len(self.clusters), [], newer, newer, older, older, newer)
+            self.clusters.append(cluster)
+            if self.window > 0:
+                self._open.append(cluster.id)
+            else:  # rate 0: singletons, nothing can join
+                cluster.state = ClusterState.CLOSED
+                self._closed.append(cluster.id)
+        cluster.members.append(lc.index)
+        cluster.newer_lo, cluster.newer_hi = min(cluster.newer_lo, newer), max(cluster.newer_hi, newer)
+        cluster.older_lo, cluster.older_hi = min(cluster.older_lo, older), max(cluster.older_hi, older)
+        cluster.last_newer = max(cluster.last_newer, newer)
+        self._cluster_of[lc.index] = cluster.id
+
+    def _joinable(self, older: int, newer: int) -> Optional[Cluster]:
+        """The most recent open cluster whose both ends are within the window of this one's."""
+        if self.window <= 0:
+            return None
+        for cid in reversed(self._open):
+            c = self.clusters[cid]
+            if (range_distance(newer, c.newer_lo, c.newer_hi) <= self.window
+                    and range_distance(older, c.older_lo, c.older_hi) <= self.window):
+                return c
+        return None
+
+    def _close(self, newest: float) -> None:
+        """Clusters the window has passed by with no new member are closed (FIFO by closing)."""
+        still_open = []
+        for cid in self._open:
+            c = self.clusters[cid]
+            if newest > c.last_newer + self.window:
+                c.state = ClusterState.CLOSED
+                self._closed.append(cid)
+            else:
+                still_open.append(cid)
+        self._open = still_open
+
+    # ---------------------------------------------------------------------------- the tests
+    def _work(self, view: GraphView, bounded: bool) -> Selection:
+        """Intra-test closed clusters, then joint-test the candidates; returns what changed."""
+        accepted_before = set(self._accepted)
+        budget = self.config["rrr.max_clusters_per_update"] if bounded else math.inf
+        tested = 0
+        while self._closed and tested < budget:
+            self._intra(self.clusters[self._closed.pop(0)])
+            tested += 1
+        if bounded:
+            group, self._candidates = self._candidates[:budget], self._candidates[budget:]
+        else:
+            group, self._candidates = self._candidates, []
+        if len(group) < budget:
+            group.extend(self._recoverable(view, budget - len(group)))
+        if group:
+            leftover = self._inter(group, view, self.config["rrr.max_solves_per_update"] if bounded else math.inf)
+            self._candidates = leftover + self._candidates
+        return self._selection(accepted_before)
+
+    def _intra(self, cluster: Cluster) -> None:
+        """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
+        self.stats["intra_tests"] += 1
+        members = cluster.members
+        lo, hi = self._span(members)
+        graph = self._chain(lo, hi, self._dead_reckoning[lo])
+        for i in members:
+            graph.add(self._lc_factor[i])
+        values = gtsam.Values()
+        for k in range(lo, hi + 1):
+            values.insert(pose_key(self._keyframes[k]), self._dead_reckoning[k])
+        result = self._solve(graph, values, self.config["rrr.intra_iterations"])
+        if result is None:
+            self._kill(cluster)
+            return
+        total = 2.0 * graph.error(result)
+        edges = self._odometry_count() + len(members)  # RRR: every odometry edge + the cluster
+        if total > chi2_quantile(self.quantile, self.dof * edges - 1):
+            self._kill(cluster)
+            return
+        for i in members:
+            if 2.0 * self._lc_factor[i].error(result) < self.link_bound:
+                cluster.good.append(i)
+            else:
+                self._set(i, State.REJECTED)
+        if not cluster.good:
+            self._kill(cluster)
+            return
+        cluster.state = ClusterState.CANDIDATE
+        self._candidates.append(cluster.id)
+
+    def _kill(self, cluster: Cluster) -> None:
+        cluster.state = ClusterState.DEAD
+        cluster.good = []
+        for i in cluster.members:
+            self._set(i, State.REJECTED)
+
+    def _recoverable(self, view: GraphView, limit: int) -> List[int]:
+        """Rejected clusters worth a new joint test: the accepted set changed since their last one
+        and the live estimate has come closer to them (their chi2 there fell by retest_ratio)."""
+        out = []
+        ratio = self.config["rrr.retest_ratio"]
+        for c in self.clusters:
+            if len(out) >= limit:
+                break
+            if c.state is not ClusterState.REJECTED or c.tested_version == self._version:
+                continue
+            chi2 = self._chi2_at(c.good, view.estimate)
+            if chi2 is not None and chi2 < ratio * c.tested_chi2:
+                out.append(c.id)
+            else:
+                c.tested_version = self._version  # not moved closer: wait for the next change
+        return out
+
+    def _inter(self, group: List[int], view: GraphView, max_solves: float) -> List[int]:
+        """Joint test of ``group`` with the accepted clusters; drop the worst until it passes.
+
+        Returns the candidates left untested when the solve budget ran out (they wait)."""
+        candidates = list(group)
+        for cid in candidates:
+            c = self.clusters[cid]
+            chi2 = self._chi2_at(c.good, view.estimate)
+            c.tested_chi2 = chi2 if chi2 is not None else math.inf
+        solves = 0
+        while candidates:
+            if solves >= max_solves:
+                return candidates
+            solves += 1
+            result = self._joint(candidates, view)
+            if result.ok:
+                for cid in candidates:
+                    self._accept(self.clusters[cid])
+                return []
+            worst = self._worst(result, candidates)
+            if worst in candidates:
+                candidates.remove(worst)
+                self._reject(self.clusters[worst])
+            else:
+                self._revoke(self.clusters[worst], view)
+        return []
+
+    def _worst(self, result: JointResult, candidates: List[int]) -> int:
+        """The cluster with the worst consistency index (its chi2 over its own bound).
+
+        As in RRR the worst candidate goes, except that an accepted cluster is revoked when it is
+        the worst of all, breaks its own bound, and the candidates in its piece of the graph hold
+        more links than it does: more evidence against it than for it."""
+        index = {cid: result.errors[cid] / self._set_bound(result.links[cid]) for cid in result.errors}
+        worst = max(index, key=index.__getitem__)
+        if worst not in candidates and index[worst] > 1.0:
+            piece = result.piece[worst]
+            support = sum(result.links[c] for c in candidates if result.piece[c] == piece)
+            if support > result.links[worst]:
+                return worst
+        return max(candidates, key=index.__getitem__)
+
+    def _joint(self, candidates: List[int], view: GraphView) -> JointResult:
+        """Solve odometry + accepted + candidates on the graph pieces the candidates touch, from
+        the live estimate, and apply RRR's joint tests there."""
+        self.stats["joint_solves"] += 1
+        ids = self._accepted + candidates
+        spans = [self._span(self.clusters[c].good) for c in ids]
+        wanted = range(len(self._accepted), len(ids))
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        involved: List[int] = []
+        piece_of: Dict[int, int] = {}
+        for n, piece in enumerate(components(spans, wanted)):
+            lo = min(spans[i][0] for i in piece)
+            hi = max(spans[i][1] for i in piece)
+            anchor = self._initial(lo, hi, view.estimate, values)
+            graph.push_back(self._chain(lo, hi, anchor))
+            for i in piece:
+                cid = ids[i]
+                involved.append(cid)
+                piece_of[cid] = n
+                for lc in self.clusters[cid].good:
+                    graph.add(self._lc_factor[lc])
+        result = self._solve(graph, values, self.config["rrr.joint_iterations"])
+        if result is None:
+            return JointResult({c: math.inf for c in involved}, {c: len(self.clusters[c].good) for c in involved},
+                               piece_of, math.inf, False)
+        errors = {c: sum(2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good) for c in involved}
+        links = {c: len(self.clusters[c].good) for c in involved}
+        total = 2.0 * graph.error(result)
+        n_links = sum(links.values())
+        all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
+        ok = (sum(errors.values()) < self._set_bound(n_links)
+              and total < chi2_quantile(self.quantile, self.dof * (self._odometry_count() + all_links) - 1))
+        if ok and self.config["rrr.joint_per_cluster"]:
+            ok = all(errors[c] < self._set_bound(links[c]) for c in involved)
+        return JointResult(errors, links, piece_of, total, ok)
+
+    def _set_bound(self, links: int) -> float:
+        """RRR's bound for the summed chi2 of ``links`` loop closures: dof = d * links - 1."""
+        return chi2_quantile(self.quantile, max(1, self.dof * links - 1))
+
+    # -------------------------------------------------------------------------- decisions
+    def _accept(self, cluster: Cluster) -> None:
+        if cluster.state is ClusterState.REJECTED:
+            self.stats["recovered"] += 1
+        cluster.state = ClusterState.ACCEPTED
+        cluster.tested_version = self._version
+        self._accepted.append(cluster.id)
+        self._version += 1
+        for i in cluster.good:
+            self._set(i, State.ACCEPTED)
+
+    def _reject(self, cluster: Cluster) -> None:
+        cluster.state = ClusterState.REJECTED
+        cluster.tested_version = self._version
+        for i in cluster.good:
+            self._set(i, State.REJECTED)
+
+    def _revoke(self, cluster: Cluster, view: GraphView) -> None:
+        self.stats["revoked"] += 1
+        self._accepted.remove(cluster.id)
+        self._version += 1
+        self._reject(cluster)
+        chi2 = self._chi2_at(cluster.good, view.estimate)
+        cluster.tested_chi2 = chi2 if chi2 is not None else math.inf
+
+    def _set(self, lc: int, state: State) -> None:
+        if self._state.get(lc) is not state:
+            self._state[lc] = state
+            self._changed.add(lc)
+
+    def _selection(self, accepted_before: set) -> Selection:
+        """Accepted links enter the graph, revoked ones leave it, the rest only change state."""
+        add = [i for cid in self._accepted if cid not in accepted_before
+               for i in self.clusters[cid].good if i not in self._in_graph]
+        remove = sorted(i for i in self._changed if i in self._in_graph and self._state[i] is not State.ACCEPTED)
+        self._in_graph.difference_update(remove)
+        self._in_graph.update(add)
+        moved = set(add) | set(remove)
+        decided = sorted(i for i in self._changed if i not in moved)
+        self._changed.clear()
+        return Selection(add=add, remove=remove, decided=decided)
+
+    # ----------------------------------------------------------------------------- helpers
+    def _span(self, members: Sequence[int]) -> Tuple[int, int]:
+        return min(self._ends[i][0] for i in members), max(self._ends[i][1] for i in members)
+
+    def _chain(self, lo: int, hi: int, anchor: Pose) -> gtsam.NonlinearFactorGraph:
+        """The odometry between ordinals lo and hi, the pose at lo held at ``anchor`` (the gauge;
+        chi2 does not depend on it)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for k in range(lo + 1, hi + 1):
+            graph.add(self._odometry[k])
+        key = pose_key(self._keyframes[lo])
+        noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
+        graph.add(gtsam.PriorFactorPose2(key, anchor, noise) if self.dim == 2 else gtsam.PriorFactorPose3(key, anchor, noise))
+        return graph
+
+    def _initial(self, lo: int, hi: int, estimate: gtsam.Values, values: gtsam.Values) -> Pose:
+        """Start values lo..hi from the live estimate (poses it does not have yet follow odometry);
+        returns the start value of the pose at lo."""
+        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        previous: Optional[Pose] = None
+        for k in range(lo, hi + 1):
+            key = pose_key(self._keyframes[k])
+            if estimate.exists(key):
+                pose = read(key)
+            elif previous is not None:
+                pose = previous.compose(self._dead_reckoning[k - 1].between(self._dead_reckoning[k]))
+            else:
+                pose = self._dead_reckoning[k]
+            values.insert(key, pose)
+            if previous is None:
+                first = pose
+            previous = pose
+        return first
+
+    def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int) -> Optional[gtsam.Values]:
+        params = gtsam.GaussNewtonParams()
+        params.setMaxIterations(iterations)
+        params.setRelativeErrorTol(1e-4)
+        try:
+            return gtsam.GaussNewtonOptimizer(graph, values, params).optimize()
+        except RuntimeError as err:  # indeterminant system and the like: the test fails
+            log.warning("rrr: solve failed: %s", err)
+            return None
+
+    def _chi2_at(self, members: Sequence[int], estimate: gtsam.Values) -> Optional[float]:
+        """Summed chi2 of loop closures at ``estimate`` (None when a pose is not in it yet)."""
+        total = 0.0
+        for i in members:
+            e = self._lcs[i].edge
+            if not (estimate.exists(pose_key(e.source)) and estimate.exists(pose_key(e.target))):
+                return None
+            total += 2.0 * self._lc_factor[i].error(estimate)
+        return total
