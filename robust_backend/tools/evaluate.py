@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--dataset", default="synthetic_grid",
                      help="catalogue name (manhattan, ring, bicocca/0.500, ...), synthetic_grid / synthetic_ring, or a g2o/TORO/iSAM file")
+    src.add_argument("--bag", metavar="DIR", help="a bag written by dataset_to_bag (it holds its outliers and ground truth)")
     p.add_argument("--ground-truth", help="ground-truth poses for a --dataset FILE")
     p.add_argument("--data", help="datasets directory (default: $ROBUST_BACKEND_DATA, else ../shared/datasets)")
     p.add_argument("--mode", action="append", help=f"robust mode, repeatable ({', '.join(sorted(MODES))}); default gauss")
@@ -96,33 +97,46 @@ def print_table(results: List[Dict[str, Any]]) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
 
 
-def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
-    from ..datasets.catalogue import DatasetNotFound
-    from ..datasets.stream import robot_stream
-    from ..evaluation.run import run_stream
-    from ..evaluation.sources import load_dataset, with_outliers
+def trial_input(args: argparse.Namespace):
+    """The stream to score: a bag (`--bag`), or a dataset with injected outliers."""
+    from ..evaluation.sources import bag_input, dataset_input, load_dataset, with_outliers
 
-    modes = args.mode or ["gauss"]
-    for m in modes:
-        if m not in MODES:
-            raise SystemExit(f"evaluate: unknown mode {m!r}; known: {', '.join(sorted(MODES))}")
+    if args.bag:
+        if args.outliers or args.ground_truth:
+            raise SystemExit("evaluate: --bag already holds its outliers and ground truth; drop --outliers/--ground-truth")
+        from ..datasets.bag_source import BagFormatError
+
+        try:
+            return bag_input(args.bag, args.dim)
+        except (BagFormatError, OSError) as err:
+            raise SystemExit(f"evaluate: {err}")
+    from ..datasets.catalogue import DatasetNotFound
+
     try:
         dataset = load_dataset(args.dataset, args.data, args.ground_truth)
     except DatasetNotFound as err:
         raise SystemExit(f"evaluate: {err}")
     dataset = with_outliers(dataset, args.outliers, args.policy, args.group_size, args.perfect, args.seed)
-    stream = robot_stream(dataset)
+    return dataset_input(dataset, args.outliers, args.policy, args.seed, args.group_size)
+
+
+def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
+    from ..evaluation.run import run_stream
+
+    modes = args.mode or ["gauss"]
+    for m in modes:
+        if m not in MODES:
+            raise SystemExit(f"evaluate: unknown mode {m!r}; known: {', '.join(sorted(MODES))}")
+    trial = trial_input(args)
     params = parse_params(args.param)
-    settings = BackendSettings(dim=args.dim or dataset.dim, update_every=args.update_every,
+    settings = BackendSettings(dim=args.dim or trial.dim, update_every=args.update_every,
                                relinearize_threshold=args.relinearize_threshold,
                                relinearize_skip=args.relinearize_skip, extra_iterations=args.extra_iterations)
     results = []
     for mode in modes:
-        label = {"dataset": dataset.name, "outliers": args.outliers, "policy": args.policy if args.outliers else "",
-                 "seed": args.seed, "group_size": args.group_size if "group" in args.policy else 0}
-        out = run_stream(stream, mode, settings, params, dataset.ground_truth,
-                         align=not dataset.ground_truth_in_graph_frame, label=label,
-                         progress=_progress(f"{dataset.name}/{mode}", args.quiet))
+        label = {"dataset": trial.name, **trial.label}
+        out = run_stream(trial.stream, mode, settings, params, trial.ground_truth, align=trial.align, label=label,
+                         progress=_progress(f"{trial.name}/{mode}", args.quiet))
         results.append(out.result.to_dict())
     return results
 
