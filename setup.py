@@ -22,6 +22,9 @@ setup(
     entry_points={
         "console_scripts": [
             "evaluate = robust_backend.tools.evaluate:main",
+            "dataset_to_bag = robust_backend.tools.dataset_to_bag:main",
+            "play_bag = robust_backend.tools.play_bag:main",
+            "backend_node = robust_backend.node:main",
         ],
     },
 )

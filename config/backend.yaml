@@ -1,1 +1,53 @@
-# parameters for backend_node (ros2 run robust_backend backend_node --ros-args --params-file config/backend.yaml)
+# backend_node parameters, with their defaults (generated from robust_backend/parameters.py).
+#   backend_node --ros-args --params-file config/backend.yaml [-p mode:=sc]
+# Applies to a node named backend_node in any namespace; for a renamed node use '/**:'.
+# [ro] = read-only: set it at startup (file or -p), a change needs a restart.
+/**/backend_node:
+  ros__parameters:
+    # [ro] robust mode deciding loop closures (restart to change); dcs | gauss | mm | sc
+    mode: "gauss"
+    # [ro] 2 = SE(2) graph, 3 = SE(3); [2, 3]
+    dim: 2
+    # frame_id of path and markers
+    map_frame: "map"
+    # [ro] keyframes per iSAM2 update; groups are cut by keyframe count, as offline; [1, 100000]
+    update_every: 10
+    # [ro] keep-last depth of the two input subscriptions; [1, 1000000]
+    qos_depth: 10000
+    # s; minimum time between path/markers messages (0 = every update; always published after an idle flush); [0.0, 3600.0]
+    publish_period: 0.5
+    # s; when no edge arrived for this long, fold whatever is queued (bounds the latency at the end of a stream); [0.01, 3600.0]
+    flush_timeout: 1.0
+    # s; how long a complete group waits for loop closures still in flight on the other topic (unless a later loop closure already arrived); [0.0, 60.0]
+    reorder_window: 0.2
+    # s; period of the diagnostics message; [0.01, 3600.0]
+    diagnostics_period: 1.0
+    # directory ~/save writes to ('' = $ROS_HOME/robust_backend, default ~/.ros/robust_backend)
+    output_dir: ""
+    isam2:
+      # [ro] iSAM2 relinearization threshold; [0.0, 100.0]
+      relinearize_threshold: 0.1
+      # [ro] iSAM2 relinearize every N updates; [1, 1000]
+      relinearize_skip: 1
+      # [ro] extra iSAM2 iterations after an update that added or removed loop closures; [0, 100]
+      extra_iterations: 2
+    markers:
+      # m; width of the loop-closure lines; [0.0, 100.0]
+      line_width: 0.05
+    sc:
+      # [ro] SC switch prior sigma Xi (paper: 1)
+      xi: 1.0
+      # [ro] SC: a loop closure is accepted iff its switch weight >= this
+      threshold: 0.5
+      # [ro] SC switch function: linear (paper) | sigmoid
+      switch_function: "linear"
+    mm:
+      # [ro] MM weight of the null (outlier) component (paper: 0.01)
+      weight: 0.01
+      # [ro] MM information scale of the null component (paper: 1e-12)
+      scale: 1.0e-12
+    dcs:
+      # [ro] DCS kernel parameter Phi
+      phi: 1.0
+      # [ro] DCS: a loop closure is accepted iff its scale >= this
+      threshold: 0.5

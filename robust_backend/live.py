@@ -1,0 +1,226 @@
+"""Live intake: edges from two topics into one Backend, folded into groups exactly as offline.
+
+The node receives odometry and loop closures on two topics, and an executor serves ready
+subscriptions round-robin, so the interleaving of the two streams is not the delivery order.
+Within each topic the order is kept (one reliable writer). The Backend already groups by
+keyframe count; what a live run must add so that its groups hold the same edges as an offline
+run of the same stream:
+
+* a loop closure naming a keyframe that odometry has not created yet is *held* and submitted as
+  soon as the keyframe exists (it expires, and is refused as ``future_keyframe``, once odometry
+  stamped after it has arrived, or once odometry has been quiet for ``reorder_window``);
+* a complete group is folded only when it is *settled*: a loop closure stamped after the group's
+  last keyframe has arrived (the loop-closure topic is in stamp order, so nothing of the group
+  is still in flight), or ``reorder_window`` has passed since the group became complete (and
+  since the last update, during which the executor may have been starved of the GIL);
+* after ``flush_timeout`` without any edge everything queued is folded (end of a stream).
+
+Pure Python and single-threaded: the node calls it from one worker thread, tests with a fake clock.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Tuple
+
+from .edges import Edge, EdgeKind
+from .graph import Backend, EdgeRejected, UpdateReport
+
+
+@dataclass
+class LiveSettings:
+    reorder_window: float = 0.2  # s
+    flush_timeout: float = 1.0  # s
+
+
+@dataclass
+class Refusal:
+    """An edge the graph refused: one log line and one counter each."""
+
+    reason: str
+    message: str
+    edge: Optional[Edge] = None
+
+
+@dataclass
+class FoldResult:
+    """What one call of :meth:`LiveGraph.fold` did."""
+
+    action: Optional[str] = None  # "step", "flush", "expire" or None
+    reports: List[UpdateReport] = field(default_factory=list)
+    refusals: List[Refusal] = field(default_factory=list)
+    error: Optional[str] = None  # an exception raised by the update (counted as solver_error)
+
+
+class LiveGraph:
+    """A Backend plus the hold buffer and the fold policy of a live stream."""
+
+    def __init__(self, backend: Backend, settings: Optional[LiveSettings] = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.backend = backend
+        self.settings = settings or LiveSettings()
+        self._clock = clock
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream (the Backend is reset by its owner)."""
+        self.order: List[int] = []  # keyframe ids in creation order
+        self._max_id: Optional[int] = None
+        self._group_started: Dict[int, float] = {}  # group -> arrival of its first keyframe
+        self._held: List[Tuple[Edge, float]] = []
+        self._next_group = 0
+        self._lc_watermark = float("-inf")  # newest stamp of a loop closure received (queued or held)
+        self._odom_watermark = float("-inf")
+        self._last_arrival = float("-inf")
+        self._last_odometry = float("-inf")
+        self._last_update_end = float("-inf")
+
+    # ------------------------------------------------------------ intake
+    def offer(self, edge: Edge, now: float) -> List[Refusal]:
+        """Submit (or hold) one received edge; the refusals it caused, to be logged once each."""
+        self._last_arrival = max(self._last_arrival, now)
+        if edge.kind is EdgeKind.ODOMETRY:
+            return self._offer_odometry(edge, now)
+        if self._is_future(edge):
+            self._held.append((edge, now))
+            self._lc_watermark = max(self._lc_watermark, edge.stamp)
+            return []
+        refusal = self._submit(edge)
+        if refusal is None:
+            self._lc_watermark = max(self._lc_watermark, edge.stamp)
+        return [refusal] if refusal else []
+
+    def _offer_odometry(self, edge: Edge, now: float) -> List[Refusal]:
+        self._last_odometry = now
+        known = len(self.backend.keyframe_ordinal)
+        refusal = self._submit(edge)
+        if refusal is not None:
+            return [refusal]
+        self._odom_watermark = max(self._odom_watermark, edge.stamp)
+        ordinal = self.backend.keyframe_ordinal
+        created = sorted((ordinal[k], k) for k in {edge.source, edge.target} if ordinal.get(k, -1) >= len(self.order))
+        for _, keyframe in created:
+            self._created(keyframe, now)
+        refusals = self._release()
+        refusals += self._expire(lambda e, _t: e.stamp < self._odom_watermark)
+        return refusals
+
+    def _created(self, keyframe: int, now: float) -> None:
+        self.order.append(keyframe)
+        self._max_id = keyframe if self._max_id is None else max(self._max_id, keyframe)
+        group = self.group_of_ordinal(len(self.order) - 1)
+        self._group_started.setdefault(group, now)
+
+    def _is_future(self, edge: Edge) -> bool:
+        """Names a keyframe that does not exist yet but may: hold it rather than refuse it."""
+        known = self.backend.keyframe_ordinal
+        missing = [k for k in (edge.source, edge.target) if k not in known]
+        return bool(missing) and (self._max_id is None or max(missing) > self._max_id)
+
+    def _submit(self, edge: Edge) -> Optional[Refusal]:
+        try:
+            self.backend.submit(edge)
+        except EdgeRejected as err:
+            return Refusal(err.reason, str(err), edge)
+        return None
+
+    def _release(self) -> List[Refusal]:
+        """Submit held loop closures whose keyframes now exist, in arrival order."""
+        known = self.backend.keyframe_ordinal
+        ready = [(e, t) for e, t in self._held if e.source in known and e.target in known]
+        if not ready:
+            return []
+        self._held = [(e, t) for e, t in self._held if not (e.source in known and e.target in known)]
+        return [r for r in (self._submit(e) for e, _ in ready) if r is not None]
+
+    def _expire(self, stale: Callable[[Edge, float], bool]) -> List[Refusal]:
+        """Give up on held loop closures: submitting them now gets their refusal."""
+        gone = [(e, t) for e, t in self._held if stale(e, t)]
+        if not gone:
+            return []
+        self._held = [(e, t) for e, t in self._held if not stale(e, t)]
+        return [r for r in (self._submit(e) for e, _ in gone) if r is not None]
+
+    # ------------------------------------------------------------ policy
+    def group_of_ordinal(self, ordinal: int) -> int:
+        """The Backend's grouping: keyframes (g*U, (g+1)*U] form group g (ordinal 0 in group 0)."""
+        return max(0, (ordinal - 1) // self.backend.settings.update_every)
+
+    def _quiet_since(self, t: float) -> float:
+        """Start of the quiet period that began at ``t`` or at the end of the last update."""
+        return max(t, self._last_update_end)
+
+    def _settled(self, now: float) -> bool:
+        last = (self._next_group + 1) * self.backend.settings.update_every
+        if last < len(self.order):
+            t_end = self.backend.keyframe_stamp.get(self.order[last], 0.0)
+            if self._lc_watermark > t_end:
+                return True
+        started = self._group_started.get(self._next_group + 1, now)
+        return now - self._quiet_since(started) >= self.settings.reorder_window
+
+    def _hold_expires(self, held_at: float) -> float:
+        """A held loop closure waits ``reorder_window`` of odometry silence after its arrival."""
+        return max(held_at, self._last_odometry, self._last_update_end) + self.settings.reorder_window
+
+    def _held_expired(self, now: float) -> bool:
+        """The first held edge is the oldest, so it expires first."""
+        return bool(self._held) and now >= self._hold_expires(self._held[0][1])
+
+    def _idle(self, now: float) -> bool:
+        return now - self._quiet_since(self._last_arrival) >= self.settings.flush_timeout
+
+    def due(self, now: float) -> Optional[str]:
+        """What :meth:`fold` would do now."""
+        if self._held_expired(now):
+            return "expire"
+        if self.backend.complete_groups() and self._settled(now):
+            return "step"
+        if (self.backend.pending() or self._held) and self._idle(now):
+            return "flush"
+        return None
+
+    def next_deadline(self, now: float) -> Optional[float]:
+        """When :meth:`due` may change with no new input (the worker sleeps until then)."""
+        times = []
+        w = self.settings.reorder_window
+        if self._held:
+            times.append(self._hold_expires(self._held[0][1]))
+        if self.backend.complete_groups():
+            times.append(self._quiet_since(self._group_started.get(self._next_group + 1, now)) + w)
+        if self.backend.pending() or self._held:
+            times.append(self._quiet_since(self._last_arrival) + self.settings.flush_timeout)
+        return min(times) if times else None
+
+    def fold(self, now: float) -> FoldResult:
+        """Do at most one thing: expire held edges, fold one group, or flush everything."""
+        action = self.due(now)
+        result = FoldResult(action)
+        if action is None:
+            return result
+        if action == "expire":
+            result.refusals = self._expire(lambda e, t: now >= self._hold_expires(t))
+            return result
+        try:
+            if action == "step":
+                report = self.backend.step()
+                result.reports = [report] if report is not None else []
+            else:
+                result.refusals = self._expire(lambda e, t: True)
+                result.reports = self.backend.flush()
+        except Exception as err:  # the node must keep running; counted as solver_error
+            result.error = f"{type(err).__name__}: {err}"
+            self._next_group += 1
+        finally:
+            self._last_update_end = self._clock()
+        if result.reports:
+            self._next_group = max(self._next_group, max(r.group for r in result.reports) + 1)
+        return result
+
+    # ----------------------------------------------------------- answers
+    def queue_length(self) -> int:
+        """Edges received but not in iSAM2 yet (queued in the Backend or held here)."""
+        return self.backend.pending() + len(self._held)
+
+    def held(self) -> int:
+        return len(self._held)

@@ -1,0 +1,220 @@
+"""The node's parameters as plain data: one list that the node declares, the params file and the
+docs are written from, and the checks that turn bad values into clear errors.
+
+No rclpy here, so tests and `config/backend.yaml` can be checked without a ROS context.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+from .graph import BackendSettings
+from .robust import MODES, make_mode
+
+NODE_NAME = "backend_node"
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: its default fixes its type; ``low``/``high`` become a ROS range."""
+
+    name: str
+    default: Any
+    description: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    read_only: bool = False
+    choices: Tuple[str, ...] = ()
+
+    @property
+    def is_integer(self) -> bool:
+        return isinstance(self.default, int) and not isinstance(self.default, bool)
+
+    @property
+    def is_float(self) -> bool:
+        return isinstance(self.default, float)
+
+
+def mode_defaults() -> Dict[str, Any]:
+    """Every robust mode's parameters with their defaults (each mode module's ``DEFAULTS``)."""
+    out: Dict[str, Any] = {}
+    for cls in MODES.values():
+        module = sys.modules.get(getattr(cls, "__module__", ""))
+        out.update(getattr(module, "DEFAULTS", {}) or {})
+    return out
+
+
+# Used when a mode module has no DESCRIPTIONS dict of its own.
+KNOWN_MODE_DESCRIPTIONS = {
+    "sc.xi": "SC switch prior sigma Xi (paper: 1)",
+    "sc.threshold": "SC: a loop closure is accepted iff its switch weight >= this",
+    "sc.switch_function": "SC switch function: linear (paper) | sigmoid",
+    "mm.weight": "MM weight of the null (outlier) component (paper: 0.01)",
+    "mm.scale": "MM information scale of the null component (paper: 1e-12)",
+    "dcs.phi": "DCS kernel parameter Phi",
+    "dcs.threshold": "DCS: a loop closure is accepted iff its scale >= this",
+}
+
+
+def _mode_descriptions() -> Dict[str, str]:
+    out: Dict[str, str] = dict(KNOWN_MODE_DESCRIPTIONS)
+    for cls in MODES.values():
+        module = sys.modules.get(getattr(cls, "__module__", ""))
+        out.update(getattr(module, "DESCRIPTIONS", {}) or {})
+    return out
+
+
+def node_parameters() -> List[ParamSpec]:
+    """All parameters of backend_node, in the order of the params file."""
+    d = BackendSettings()
+    specs = [
+        ParamSpec("mode", "gauss", "robust mode deciding loop closures (restart to change)",
+                  read_only=True, choices=tuple(sorted(MODES))),
+        ParamSpec("dim", d.dim, "2 = SE(2) graph, 3 = SE(3)", 2, 3, read_only=True),
+        ParamSpec("map_frame", "map", "frame_id of path and markers"),
+        ParamSpec("update_every", d.update_every,
+                  "keyframes per iSAM2 update; groups are cut by keyframe count, as offline", 1, 100000,
+                  read_only=True),
+        ParamSpec("isam2.relinearize_threshold", d.relinearize_threshold, "iSAM2 relinearization threshold",
+                  0.0, 100.0, read_only=True),
+        ParamSpec("isam2.relinearize_skip", d.relinearize_skip, "iSAM2 relinearize every N updates", 1, 1000,
+                  read_only=True),
+        ParamSpec("isam2.extra_iterations", d.extra_iterations,
+                  "extra iSAM2 iterations after an update that added or removed loop closures", 0, 100,
+                  read_only=True),
+        ParamSpec("qos_depth", 10000, "keep-last depth of the two input subscriptions", 1, 1000000, read_only=True),
+        ParamSpec("publish_period", 0.5, "s; minimum time between path/markers messages (0 = every update; "
+                  "always published after an idle flush)", 0.0, 3600.0),
+        ParamSpec("flush_timeout", 1.0, "s; when no edge arrived for this long, fold whatever is queued "
+                  "(bounds the latency at the end of a stream)", 0.01, 3600.0),
+        ParamSpec("reorder_window", 0.2, "s; how long a complete group waits for loop closures still in "
+                  "flight on the other topic (unless a later loop closure already arrived)", 0.0, 60.0),
+        ParamSpec("diagnostics_period", 1.0, "s; period of the diagnostics message", 0.01, 3600.0),
+        ParamSpec("output_dir", "", "directory ~/save writes to ('' = $ROS_HOME/robust_backend, "
+                  "default ~/.ros/robust_backend)"),
+        ParamSpec("markers.line_width", 0.05, "m; width of the loop-closure lines", 0.0, 100.0),
+    ]
+    described = _mode_descriptions()
+    for name, default in mode_defaults().items():
+        text = described.get(name, f"parameter of robust mode '{name.split('.')[0]}' (see robust/{name.split('.')[0]}.py)")
+        specs.append(ParamSpec(name, default, text, read_only=True))
+    return specs
+
+
+def check(specs: Sequence[ParamSpec], values: Mapping[str, Any]) -> None:
+    """ValueError with a readable message for a value no spec allows (types are rclpy's job)."""
+    by_name = {s.name: s for s in specs}
+    for name, value in values.items():
+        spec = by_name.get(name)
+        if spec is None:
+            continue
+        if spec.choices and value not in spec.choices:
+            raise ValueError(f"parameter {name}: must be one of {', '.join(spec.choices)}, got {value!r}")
+        if (spec.is_float or spec.is_integer) and not isinstance(value, bool):
+            x = float(value)
+            if not math.isfinite(x):
+                raise ValueError(f"parameter {name}: must be finite, got {value!r}")
+            if spec.low is not None and x < spec.low or spec.high is not None and x > spec.high:
+                raise ValueError(f"parameter {name}: must be within [{spec.low}, {spec.high}], got {value!r}")
+
+
+def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
+    return BackendSettings(dim=int(values["dim"]), update_every=int(values["update_every"]),
+                           relinearize_threshold=float(values["isam2.relinearize_threshold"]),
+                           relinearize_skip=int(values["isam2.relinearize_skip"]),
+                           extra_iterations=int(values["isam2.extra_iterations"]))
+
+
+def mode_params(values: Mapping[str, Any]) -> Dict[str, Any]:
+    """The robust-mode parameters (every mode reads only its own prefix)."""
+    names = set(mode_defaults())
+    return {k: v for k, v in values.items() if k in names}
+
+
+def build_mode(values: Mapping[str, Any]):
+    """The robust mode the values ask for; ValueError (the mode's own message) when they are bad."""
+    return make_mode(str(values["mode"]), int(values["dim"]), mode_params(values))
+
+
+# ----------------------------------------------------------------- text
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        text = repr(value)
+        if "e" in text and "." not in text.split("e")[0]:  # 1e-12 -> 1.0e-12 (YAML 1.1 float)
+            mantissa, exponent = text.split("e")
+            text = f"{mantissa}.0e{exponent}"
+        return text
+    if isinstance(value, int):
+        return str(value)
+    return '"' + str(value).replace('"', '\\"') + '"'
+
+
+def _range_text(spec: ParamSpec) -> str:
+    if spec.choices:
+        return " | ".join(spec.choices)
+    if spec.low is not None:
+        return f"[{_yaml_value(type(spec.default)(spec.low))}, {_yaml_value(type(spec.default)(spec.high))}]"
+    return ""
+
+
+def yaml_text(specs: Sequence[ParamSpec], node_name: str = NODE_NAME) -> str:
+    """The params file: nested by the dots of the names, a comment per parameter."""
+    lines = [f"# backend_node parameters, with their defaults (generated from robust_backend/parameters.py).",
+             f"#   backend_node --ros-args --params-file config/backend.yaml [-p mode:=sc]",
+             f"# Applies to a node named {node_name} in any namespace; for a renamed node use '/**:'.",
+             f"# [ro] = read-only: set it at startup (file or -p), a change needs a restart.",
+             f"/**/{node_name}:", "  ros__parameters:"]
+    groups: Dict[str, List[ParamSpec]] = {}
+    for spec in specs:
+        head = spec.name.split(".")[0] if "." in spec.name else ""
+        groups.setdefault(head, []).append(spec)
+    for head, members in groups.items():
+        indent = "    "
+        if head:
+            lines.append(f"    {head}:")
+            indent = "      "
+        for spec in members:
+            key = spec.name.split(".", 1)[1] if head else spec.name
+            note = ("[ro] " if spec.read_only else "") + spec.description
+            rng = _range_text(spec)
+            if rng:
+                note += f"; {rng}"
+            lines.append(f"{indent}# {note}")
+            lines.append(f"{indent}{key}: {_yaml_value(spec.default)}")
+    return "\n".join(lines) + "\n"
+
+
+def markdown_table(specs: Sequence[ParamSpec]) -> str:
+    rows = ["| parameter | default | range | runtime | description |", "|---|---|---|---|---|"]
+    for s in specs:
+        rows.append(f"| `{s.name}` | `{_yaml_value(s.default)}` | {_range_text(s)} | "
+                    f"{'no (restart)' if s.read_only else 'yes'} | {s.description} |")
+    return "\n".join(rows) + "\n"
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """`python -m robust_backend.parameters [--yaml FILE] [--markdown]`: regenerate the params file
+    (after adding a mode) or print the docs table."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m robust_backend.parameters", description=main.__doc__)
+    ap.add_argument("--yaml", help="write the params file here (e.g. config/backend.yaml)")
+    ap.add_argument("--markdown", action="store_true", help="print the parameters table")
+    args = ap.parse_args(argv)
+    specs = node_parameters()
+    if args.yaml:
+        with open(args.yaml, "w") as fh:
+            fh.write(yaml_text(specs))
+    if args.markdown:
+        print(markdown_table(specs), end="")
+    if not args.yaml and not args.markdown:
+        print(yaml_text(specs), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""LiveGraph: two topics delivered in any interleaving give exactly the offline groups and result."""
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+
+from robust_backend.datasets import synthetic
+from robust_backend.datasets.outliers import inject
+from robust_backend.datasets.stream import robot_stream
+from robust_backend.edges import Edge, EdgeKind
+from robust_backend.evaluation.run import run_stream
+from robust_backend.graph import Backend, BackendSettings
+from robust_backend.live import LiveGraph, LiveSettings
+from robust_backend.robust import make_mode
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _live(mode: str = "gauss", settings: BackendSettings | None = None, window: float = 0.2, flush: float = 1.0):
+    settings = settings or BackendSettings()
+    clock = FakeClock()
+    backend = Backend(make_mode(mode, settings.dim), settings)
+    return LiveGraph(backend, LiveSettings(window, flush), clock), clock
+
+
+def _drain(live: LiveGraph, clock: FakeClock, log: list) -> None:
+    while (result := live.fold(clock.t)).action is not None:
+        log.extend(result.refusals)
+        assert result.error is None
+
+
+def _deliver(live: LiveGraph, clock: FakeClock, messages, dt: float = 1e-4) -> list:
+    refusals: list = []
+    for edge in messages:
+        clock.t += dt
+        refusals += live.offer(edge, clock.t)
+        _drain(live, clock, refusals)
+    clock.t += live.settings.flush_timeout + 1.0
+    _drain(live, clock, refusals)
+    return refusals
+
+
+def _interleave(edges, rng, lc_bias: float):
+    """A random merge of the two topics that keeps each topic's own order."""
+    odo = [e for e in edges if e.kind is EdgeKind.ODOMETRY]
+    lcs = [e for e in edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    out, i, j = [], 0, 0
+    while i < len(odo) or j < len(lcs):
+        take_lc = j < len(lcs) and (i >= len(odo) or rng.random() < lc_bias)
+        if take_lc:
+            out.append(lcs[j]); j += 1
+        else:
+            out.append(odo[i]); i += 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def world():
+    ds = inject(synthetic.generate("synthetic_ring"), 30, policy="random", seed=3)
+    stream = robot_stream(ds)
+    offline = run_stream(stream, "gauss", BackendSettings())
+    return stream, offline
+
+
+@pytest.mark.parametrize("lc_bias", [0.2, 0.5, 0.8])  # loop closures behind / even / ahead of odometry
+def test_any_interleaving_gives_the_offline_result(world, lc_bias):
+    stream, offline = world
+    live, clock = _live()
+    refusals = _deliver(live, clock, _interleave(stream.edges, np.random.default_rng(7), lc_bias))
+    assert refusals == []
+    poses = live.backend.poses()
+    assert len(poses) == len(offline.poses)
+    assert live.backend.updates == offline.backend.updates
+    for k, pose in offline.poses.items():
+        assert poses[k].equals(pose, 1e-9), k
+    assert {i: d.state for i, d in live.backend.decisions.items()} == \
+        {i: d.state for i, d in offline.backend.decisions.items()}
+
+
+def _odometry(n: int, stamp0: float = 0.0):
+    info = np.diag([100.0, 100.0, 100.0])
+    return [Edge(k, k + 1, gtsam.Pose2(1, 0, 0), info, EdgeKind.ODOMETRY, stamp0 + k + 1) for k in range(n)]
+
+
+def test_early_loop_closure_is_held_until_its_keyframe_exists():
+    live, clock = _live(settings=BackendSettings(update_every=2))
+    odo = _odometry(6)
+    lc = Edge(5, 0, gtsam.Pose2(-5, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 5.0)
+    assert live.offer(lc, 0.0) == [] and live.held() == 1
+    for e in odo[:5]:
+        assert live.offer(e, 0.01) == []
+    assert live.held() == 0 and live.backend.loop_closures[0].edge is lc
+
+
+def test_a_loop_closure_naming_a_keyframe_that_never_comes_expires_once():
+    live, clock = _live(settings=BackendSettings(update_every=2))
+    odo = _odometry(6)
+    for e in odo[:3]:
+        live.offer(e, 0.0)
+    bogus = Edge(99999, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 3.0)
+    assert live.offer(bogus, 0.0) == []
+    refusals = live.offer(odo[3], 0.01)  # odometry stamped after it: the keyframe should exist by now
+    assert [r.reason for r in refusals] == ["future_keyframe"]
+    assert live.backend.rejected["future_keyframe"] == 1 and live.held() == 0
+
+
+def test_held_loop_closure_expires_when_odometry_goes_quiet():
+    live, clock = _live(settings=BackendSettings(update_every=10), window=0.2)
+    for e in _odometry(3):
+        live.offer(e, 0.0)
+    live.offer(Edge(50, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 100.0), 0.0)
+    assert live.due(0.1) is None
+    assert live.next_deadline(0.1) == pytest.approx(0.2)
+    result = live.fold(0.25)
+    assert result.action == "expire" and [r.reason for r in result.refusals] == ["future_keyframe"]
+
+
+def test_complete_group_waits_for_loop_closures_in_flight():
+    live, clock = _live(settings=BackendSettings(update_every=2), window=0.2)
+    odo = _odometry(4)
+    for e in odo[:3]:  # keyframes 0..3: group 0 = {0, 1, 2}, keyframe 3 starts group 1
+        live.offer(e, 0.0)
+    assert live.backend.complete_groups() == 1
+    assert live.due(0.05) is None  # no loop closure stamped after keyframe 2 yet: wait
+    late = Edge(2, 0, gtsam.Pose2(2, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 2.0)
+    live.offer(late, 0.06)
+    assert live.due(0.07) is None  # stamped at keyframe 2 itself: more may follow
+    live.offer(Edge(3, 1, gtsam.Pose2(2, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 3.0), 0.08)
+    assert live.due(0.09) == "step"  # a later loop closure arrived: group 0 is settled
+    report = live.fold(0.09).reports[0]
+    assert report.group == 0 and report.loop_closures_added == 1
+
+
+def test_complete_group_folds_after_the_window_without_loop_closures():
+    live, clock = _live(settings=BackendSettings(update_every=2), window=0.2, flush=5.0)
+    for e in _odometry(3):
+        live.offer(e, 1.0)
+    assert live.due(1.1) is None
+    assert live.next_deadline(1.1) == pytest.approx(1.2)
+    assert live.due(1.2001) == "step"
+
+
+def test_idle_stream_is_flushed():
+    live, clock = _live(settings=BackendSettings(update_every=10), flush=1.0)
+    for e in _odometry(3):
+        live.offer(e, 0.0)
+    assert live.due(0.5) is None
+    assert live.due(1.0) == "flush"
+    clock.t = 1.0
+    result = live.fold(1.0)
+    assert len(live.backend.poses()) == 4 and live.queue_length() == 0 and result.action == "flush"
+
+
+def test_solver_error_is_caught():
+    live, clock = _live(settings=BackendSettings(update_every=10), flush=1.0)
+    for e in _odometry(3):
+        live.offer(e, 0.0)
+
+    def boom():
+        raise RuntimeError("indeterminant system")
+
+    live.backend.flush = boom
+    result = live.fold(2.0)
+    assert result.action == "flush" and "indeterminant" in result.error
+
+
+def test_refusals_come_back_once_each():
+    live, clock = _live(settings=BackendSettings(update_every=10))
+    odo = _odometry(4)
+    for e in odo:
+        live.offer(e, 0.0)
+    bad = [
+        dataclasses.replace(odo[0], kind=EdgeKind.LOOP_CLOSURE, source=2, target=2),  # self loop
+        Edge(-7, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 4.0),  # unknown keyframe
+        Edge(1, 2, gtsam.Pose3(), np.eye(6), EdgeKind.LOOP_CLOSURE, 4.0),  # 3D edge in a 2D graph
+    ]
+    reasons = [r.reason for e in bad for r in live.offer(e, 0.0)]
+    assert reasons == ["self_loop", "unknown_keyframe", "wrong_dimension"]

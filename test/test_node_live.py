@@ -1,0 +1,305 @@
+"""End to end: backend_node as a subprocess on a private ROS domain, fed a stream as fast as
+possible, must reproduce the offline run (`evaluation.run.run_stream`) of the same stream."""
+from __future__ import annotations
+
+import json
+import math
+import re
+import signal
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+import pytest
+
+import live_harness as H
+
+pytest.importorskip("rclpy")
+if H.executable("backend_node") is None:
+    pytest.skip("backend_node not installed (pip install -e . --no-deps)", allow_module_level=True)
+
+from msg_adapters.edges import edge_to_odometry  # noqa: E402
+from msg_adapters.types import rclpy_types  # noqa: E402
+from robust_backend.datasets import synthetic  # noqa: E402
+from robust_backend.datasets.outliers import inject  # noqa: E402
+from robust_backend.datasets.stream import robot_stream  # noqa: E402
+from robust_backend.edges import EdgeKind  # noqa: E402
+from robust_backend.evaluation.metrics import rmse_xy  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.graph import BackendSettings  # noqa: E402
+from robust_backend.robust import MODES, State  # noqa: E402
+
+FAST = {"flush_timeout": 0.5, "diagnostics_period": 0.25, "publish_period": 0.5}
+
+
+# name -> dataset_to_bag arguments (ring is skipped when the shared datasets are absent)
+WORLDS = {
+    "ring": ["ring"],
+    "synthetic_grid+100": ["synthetic_grid", "--outliers", "100", "--policy", "random", "--seed", "1"],
+}
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> Dict[str, Any]:
+    return {"dir": tmp_path_factory.mktemp("bags")}
+
+
+def _bag(bags, name):
+    """The world's bag (made once with the dataset_to_bag console script) and its contents."""
+    if name not in bags:
+        import subprocess
+
+        from robust_backend.datasets.bag_source import read_bag
+
+        out = bags["dir"] / name.replace("+", "_")
+        proc = subprocess.run([H.executable("dataset_to_bag"), *WORLDS[name], str(out), "--quiet"],
+                              capture_output=True, text=True, timeout=120)
+        bags[name] = (out, read_bag(out)) if proc.returncode == 0 else proc.stderr
+    if isinstance(bags[name], str):
+        pytest.skip(f"no bag for {name}: {bags[name].strip()}")
+    return bags[name]
+
+
+def _done(n_keyframes: int, n_lc: int):
+    def check(rec: H.Recording) -> bool:
+        d = rec.diagnostics or {}
+        return (bool(rec.paths) and len(rec.paths[-1][1].poses) == n_keyframes and d.get("queue_length") == "0"
+                and d.get("keyframes") == str(n_keyframes) and d.get("loop_closures") == str(n_lc))
+    return check
+
+
+def run_live(stream, mode: str, tmp_path: Path, messages=None, params: Optional[Dict[str, Any]] = None,
+             timeout: float = 90.0, n_lc: Optional[int] = None, before_stop=None, bag: Optional[Path] = None):
+    """Start the node, feed it (``bag`` with play_bag, else ``messages`` or the stream published from
+    here), wait for the final path, stop it."""
+    domain = H.private_domain()
+    if bag is None:
+        messages = messages if messages is not None else H.stream_messages(stream)
+    order = H.keyframe_order(stream)
+    n_lc = n_lc if n_lc is not None else sum(1 for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE)
+    node = H.NodeProcess(domain, {"mode": mode, **FAST, **(params or {})}, tmp_path / f"node_{mode}.log")
+    ros = H.Ros(domain)
+    extra, player = None, None
+    try:
+        if bag is None:
+            ros.publishers(len(messages))
+        ros.wait_for_node()
+        start = time.monotonic()
+        if bag is None:
+            ros.publish(messages)
+        else:
+            player = H.play_bag(domain, bag, tmp_path / "play_bag.log")
+        finished = ros.wait_until(_done(len(order), n_lc), timeout)
+        elapsed = time.monotonic() - start
+        if finished:  # decisions travel on other topics than the path: give them a moment
+            ros.wait_until(lambda r: len({id(m) for _, _, m in r.decisions}) >= n_lc, 5.0)
+        if before_stop is not None:
+            extra = before_stop(ros)
+        rec = ros.snapshot()
+    finally:
+        ros.close()
+        rc = node.stop()
+        if player is not None:
+            assert player.wait(30) == 0, (tmp_path / "play_bag.log").read_text()
+    log = node.log()
+    assert finished, f"node did not finish; diagnostics {rec.diagnostics}\n{log[-3000:]}"
+    return rec, log, rc, elapsed, order, extra
+
+
+def _offline(stream, mode: str):
+    return run_stream(stream, mode, BackendSettings())
+
+
+@pytest.mark.parametrize("mode", sorted(MODES))
+@pytest.mark.parametrize("world_name", list(WORLDS))
+def test_live_matches_offline(bags, world_name, mode, tmp_path):
+    bag, source = _bag(bags, world_name)
+    stream = source.stream  # the edges exactly as the node decodes them
+    offline = _offline(stream, mode)
+    rec, log, rc, elapsed, order, _ = run_live(stream, mode, tmp_path, bag=bag)
+    assert rc == 0, log[-2000:]
+    assert "Traceback" not in log
+
+    # (a) every keyframe, RMSE as offline
+    live_poses = H.path_poses(rec.paths[-1][1], order)
+    assert len(live_poses) == len(offline.poses) == len(order)
+    align = not source.ground_truth_in_graph_frame
+    live_rmse = rmse_xy(live_poses, source.ground_truth, align=align)
+    offline_rmse = rmse_xy(offline.poses, source.ground_truth, align=align)
+    tolerance = 0.01 if mode == "gauss" else 0.05
+    assert live_rmse == pytest.approx(offline_rmse, rel=tolerance, abs=1e-6)
+
+    # (b) every loop closure got a decision on the accepted/rejected topics, the same as offline
+    keys = H.decision_keys(stream)
+    live = H.final_decisions(rec, keys)
+    offline_accepted = {i: d.state is State.ACCEPTED for i, d in offline.backend.decisions.items()}
+    assert set(live) == set(offline_accepted), "loop closures without a decision message"
+    same = sum(live[i] == offline_accepted[i] for i in offline_accepted) / max(1, len(offline_accepted))
+    assert same >= (1.0 if mode == "gauss" else 0.99)
+    d = rec.diagnostics
+    assert int(d["loop_closures_accepted"]) == sum(live.values())
+    assert int(d["loop_closures_pending"]) == 0
+    max_diff = max(float(np.hypot(*(np.asarray(live_poses[k].translation()) - np.asarray(p.translation()))))
+                   for k, p in offline.poses.items())
+    print(f"\n{world_name}/{mode}: live RMSE {live_rmse:.4f} m, offline {offline_rmse:.4f} m, max |dp| {max_diff:.2e} m,"
+          f" updates {d['updates']} (offline {offline.result.updates}), same decisions {same:.4f}, {elapsed:.1f} s")
+    # same groups, same iSAM2 operations: the live estimate is the offline one
+    assert max_diff < 1e-6, f"live and offline estimates differ by {max_diff} m (grouping?)"
+
+
+# ----------------------------------------------------------------- bad input
+def _bad_messages(types, lc_template, odometry_template) -> List[Tuple[str, Any]]:
+    """(expected reason, message) for each kind of malformed edge."""
+    from copy import deepcopy
+
+    def variant(msg, **changes):
+        m = deepcopy(msg)
+        for path, value in changes.items():
+            obj = m
+            parts = path.split(".")
+            for p in parts[:-1]:
+                obj = getattr(obj, p)
+            setattr(obj, parts[-1], value)
+        return m
+
+    cov = np.array(lc_template.pose.covariance, dtype=float)
+    non_pd = cov.copy()
+    non_pd[0] = -1.0
+    return [
+        ("not_finite", variant(lc_template, **{"pose.pose.position.x": math.nan})),
+        ("not_positive_definite", variant(lc_template, **{"pose.covariance": non_pd})),
+        ("unknown_keyframe", variant(lc_template, **{"header.frame_id": "-5"})),
+        ("future_keyframe", variant(lc_template, **{"header.frame_id": "99999"})),
+        ("self_loop", variant(lc_template, child_frame_id=lc_template.header.frame_id)),
+        ("duplicate", deepcopy(lc_template)),
+        ("bad_frame_id", variant(lc_template, child_frame_id="keyframe seven")),
+        ("bad_quaternion", variant(odometry_template, **{"pose.pose.orientation.w": 3.0})),
+    ]
+
+
+def test_malformed_edges_are_refused_once_and_change_nothing(tmp_path):
+    dataset = synthetic.generate("synthetic_ring")
+    stream = robot_stream(dataset)
+    types = rclpy_types()
+    clean = H.stream_messages(stream, types)
+    # insert the bad ones after the first loop closure (the duplicate repeats it)
+    first_lc = next(i for i, (is_lc, _) in enumerate(clean) if is_lc)
+    lc_msg = clean[first_lc][1]
+    odo_msg = clean[first_lc - 1][1]
+    bad = _bad_messages(types, lc_msg, odo_msg)
+    messages = clean[:first_lc + 1] + [(reason != "bad_quaternion", m) for reason, m in bad] + clean[first_lc + 1:]
+    offline = _offline(stream, "gauss")
+
+    def save(ros):
+        return _call_trigger(ros, "/backend_node/save")
+
+    rec, log, rc, _, order, saved = run_live(stream, "gauss", tmp_path, messages=messages,
+                                             params={"output_dir": str(tmp_path / "out")}, before_stop=save)
+    assert rc == 0 and "Traceback" not in log
+    for reason, _ in bad:
+        lines = [ln for ln in log.splitlines() if f"[{reason}]" in ln]
+        assert len(lines) == 1, (reason, lines)
+        assert "WARN" in lines[0]
+        assert rec.diagnostics.get(f"rejected_edges.{reason}") == "1", (reason, rec.diagnostics)
+    live_poses = H.path_poses(rec.paths[-1][1], order)
+    assert len(live_poses) == len(offline.poses)
+    for k, pose in offline.poses.items():
+        assert np.allclose(np.asarray(live_poses[k].translation()), np.asarray(pose.translation()), atol=1e-6), k
+
+    # ~/save: a g2o that reads back, and the decisions beside it
+    assert saved is not None and saved.success, saved
+    g2o_path, json_path = saved.message.split()
+    from robust_backend.datasets.readers import read_g2o
+
+    graph = read_g2o(g2o_path)
+    assert graph.num_poses == len(offline.poses)
+    assert len(graph.loop_closures) == len(offline.backend.loop_closures)
+    doc = json.loads(Path(json_path).read_text())
+    assert [lc["state"] for lc in doc["loop_closures"]] == ["accepted"] * len(offline.backend.loop_closures)
+
+
+def _call_trigger(ros, name: str, timeout: float = 10.0):
+    from std_srvs.srv import Trigger
+
+    client = ros.node.create_client(Trigger, name)
+    try:
+        if not client.wait_for_service(timeout_sec=timeout):
+            return None
+        future = client.call_async(Trigger.Request())
+        deadline = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return future.result()
+    finally:
+        ros.node.destroy_client(client)
+
+
+def _set_parameter(ros, name: str, value) -> Any:
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = ros.node.create_client(SetParameters, "/backend_node/set_parameters")
+    try:
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        deadline = time.monotonic() + 10.0
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return future.result().results[0]
+    finally:
+        ros.node.destroy_client(client)
+
+
+def test_parameters_services_and_sigterm(tmp_path):
+    dataset = synthetic.generate("synthetic_ring")
+    stream = robot_stream(dataset)
+
+    def poke(ros):
+        results = {
+            "bad_range": _set_parameter(ros, "publish_period", -1.0),
+            "read_only": _set_parameter(ros, "mode", "sc"),
+            "wrong_type": _set_parameter(ros, "flush_timeout", "soon"),
+            "good": _set_parameter(ros, "publish_period", 0.1),
+        }
+        results["reset"] = _call_trigger(ros, "/backend_node/reset")
+        ros.wait_until(lambda r: r.paths and len(r.paths[-1][1].poses) == 0, 5.0)
+        results["path_after_reset"] = len(ros.snapshot().paths[-1][1].poses)
+        return results
+
+    domain_log = tmp_path
+    rec, log, rc, _, order, results = run_live(stream, "gauss", domain_log, before_stop=poke)
+    assert not results["bad_range"].successful and results["bad_range"].reason
+    assert not results["read_only"].successful
+    assert not results["wrong_type"].successful
+    assert results["good"].successful
+    assert results["reset"].success and results["path_after_reset"] == 0
+
+
+def test_bad_startup_values_exit_non_zero(tmp_path):
+    import subprocess
+
+    exe = H.executable("backend_node")
+    env = H.ros_env(H.private_domain())
+    for args, needle in [(["-p", "mode:=nonsense"], "mode"), (["-p", "dim:=4"], "dim"),
+                         (["-p", "flush_timeout:=-1.0"], "flush_timeout"), (["-p", "sc.xi:=0.0", "-p", "mode:=sc"], "sc.xi")]:
+        if "sc" not in MODES and "sc.xi:=0.0" in args:
+            continue
+        proc = subprocess.run([exe, "--ros-args", "--params-file", str(H.CONFIG), *args], env=env,
+                              capture_output=True, text=True, timeout=30)
+        assert proc.returncode != 0, args
+        out = proc.stdout + proc.stderr
+        assert needle in out and "Traceback" not in out, out
+
+
+def test_sigterm_is_a_clean_exit(tmp_path):
+    domain = H.private_domain()
+    node = H.NodeProcess(domain, {"mode": "gauss", **FAST}, tmp_path / "node.log")
+    ros = H.Ros(domain)
+    try:
+        ros.publishers(10)
+        ros.wait_for_node()
+    finally:
+        ros.close()
+    rc = node.stop(signal.SIGTERM)
+    assert rc == 0 and "Traceback" not in node.log(), node.log()
