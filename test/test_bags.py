@@ -248,6 +248,16 @@ def test_manhattan_bag_counts(tmp_path):
     source = read_bag(bag)
     assert sum(source.stream.false) == 100 and len(source.ground_truth) == 3500 and source.dim == 2
     assert source.info["dataset"] == "manhattan" and source.info["policy"] == "random"
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+
+    for topic in (L.ODOMETRY_TOPIC, L.LOOP_CLOSURE_TOPIC, L.FALSE_LOOP_CLOSURE_TOPIC):
+        for _, decoded, raw in msgs[topic]:
+            msg = deserialize_message(raw, Odometry)
+            assert (msg.header.frame_id, msg.child_frame_id) == (decoded.header.frame_id, decoded.child_frame_id)
+            assert (msg.pose.pose.position.x, msg.pose.pose.orientation.z) == \
+                (decoded.pose.pose.position.x, decoded.pose.pose.orientation.z)
+            assert list(msg.pose.covariance) == list(decoded.pose.covariance)
 
 
 def test_existing_output_dir_is_refused(tmp_path, capsys):
@@ -283,6 +293,17 @@ def test_evaluate_bag_equals_evaluate_dataset(ring_bag, tmp_path):
     assert b["rmse_m"] == a["rmse_m"]  # bit for bit: both feed iSAM2 the decoded edges
 
 
+def test_evaluate_manhattan_bag_equals_evaluate_dataset(tmp_path):
+    """Issue 3: the manhattan + 100 random outliers (seed 1) bag scores exactly as the dataset does."""
+    _manhattan_or_skip()
+    bag = make_bag(tmp_path, "manhattan", "--outliers", "100", "--policy", "random", "--seed", "1", name="m100")
+    a = _evaluate(tmp_path, "--dataset", "manhattan", "--outliers", "100", "--policy", "random", "--seed", "1")
+    b = _evaluate(tmp_path, "--bag", str(bag))
+    assert (a["poses"], a["loop_closures"], a["accepted"]) == (b["poses"], b["loop_closures"], b["accepted"]) == (3500, 2199, 2199)
+    assert a["rmse_m"] > 10.0  # gauss is destroyed by the outliers
+    assert abs(b["rmse_m"] - a["rmse_m"]) <= 1e-9
+
+
 def test_evaluate_bag_rejects_outlier_options(ring_bag):
     with pytest.raises(SystemExit, match="already holds"):
         evaluate.main(["--bag", str(ring_bag), "--outliers", "5", "--quiet"])
@@ -305,6 +326,27 @@ def _play(bag: Path, domain: int, *extra: str, timeout: float = 120.0) -> subpro
 
 
 def test_play_bag_delivers_every_message(ring_bag, tmp_path, monkeypatch):
+    expected = {L.ODOMETRY_TOPIC: 433, "/replayed/loop_closures": 46, L.FALSE_LOOP_CLOSURE_TOPIC: 20,
+                L.GROUND_TRUTH_PATH_TOPIC: 1, L.DATASET_INFO_TOPIC: 1}
+    _play_and_count(ring_bag, expected, tmp_path, monkeypatch)
+
+
+def test_play_bag_delivers_the_ring_dataset_with_outliers(tmp_path, monkeypatch):
+    """The real Ring (433 odometry, 26 loop closures) + 100 random outliers, as fast as possible."""
+    from robust_backend.datasets.catalogue import DatasetNotFound
+
+    try:
+        load_dataset("ring")
+    except DatasetNotFound as err:
+        pytest.skip(f"ring not available: {err}")
+    bag = make_bag(tmp_path, "ring", "--outliers", "100", "--policy", "random", "--seed", "1", name="ring_bag")
+    expected = {L.ODOMETRY_TOPIC: 433, "/replayed/loop_closures": 126, L.FALSE_LOOP_CLOSURE_TOPIC: 100,
+                L.GROUND_TRUTH_PATH_TOPIC: 1, L.DATASET_INFO_TOPIC: 1}
+    _play_and_count(bag, expected, tmp_path, monkeypatch)
+
+
+def _play_and_count(bag: Path, expected: Dict[str, int], tmp_path: Path, monkeypatch) -> None:
+    """play_bag BAG --as-fast-as-possible into a subscriber here: count in == count out, in bag order."""
     import rclpy
     from nav_msgs.msg import Odometry, Path as PathMsg
     from rclpy.executors import SingleThreadedExecutor
@@ -338,13 +380,11 @@ def test_play_bag_delivers_every_message(ring_bag, tmp_path, monkeypatch):
     spinner.start()
     try:
         report_path = tmp_path / "sent.json"
-        done = _play(ring_bag, domain, "--as-fast-as-possible", "--wait-for", "1", "--wait-timeout", "30",
+        done = _play(bag, domain, "--as-fast-as-possible", "--wait-for", "1", "--wait-timeout", "30",
                      "--remap", "/loop_closures:=/replayed/loop_closures", "--json", str(report_path), "--linger", "0.5")
         assert done.returncode == 0, done.stderr
         report = json.loads(report_path.read_text())
         deadline = time.monotonic() + 10
-        expected = {L.ODOMETRY_TOPIC: 433, "/replayed/loop_closures": 46, L.FALSE_LOOP_CLOSURE_TOPIC: 20,
-                    L.GROUND_TRUTH_PATH_TOPIC: 1, L.DATASET_INFO_TOPIC: 1}
         while time.monotonic() < deadline:
             with lock:
                 if {t: len(v) for t, v in got.items()} == expected:
@@ -354,11 +394,11 @@ def test_play_bag_delivers_every_message(ring_bag, tmp_path, monkeypatch):
             received = {t: len(v) for t, v in got.items()}
         assert received == expected
         sent = {t["topic"]: t["sent"] for t in report["topics"].values()}
-        assert sent == expected and report["messages"] == 501
+        assert sent == expected and report["messages"] == sum(expected.values())
         assert all(t["acked"] for t in report["topics"].values())
         assert report["topics"][L.LOOP_CLOSURE_TOPIC]["qos"]["reliability"] == "reliable"
         # per topic, in bag order
-        source = read_bag(ring_bag)
+        source = read_bag(bag)
         odo_ids = [(e.source, e.target) for e in source.stream.edges if e.kind is EdgeKind.ODOMETRY]
         assert [(int(m.header.frame_id), int(m.child_frame_id)) for m in got[L.ODOMETRY_TOPIC]] == odo_ids
     finally:
