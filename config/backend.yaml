@@ -4,7 +4,7 @@
 # [ro] = read-only: set it at startup (file or -p), a change needs a restart.
 /**/backend_node:
   ros__parameters:
-    # [ro] robust mode deciding loop closures (restart to change); dcs | gauss | mm | sc
+    # [ro] robust mode deciding loop closures (restart to change); dcs | gauss | mm | rrr | sc
     mode: "gauss"
     # [ro] 2 = SE(2) graph, 3 = SE(3); [2, 3]
     dim: 2
@@ -18,12 +18,18 @@
     publish_period: 0.5
     # s; when no edge arrived for this long, fold whatever is queued (bounds the latency at the end of a stream); [0.01, 3600.0]
     flush_timeout: 1.0
-    # s; how long a complete group waits for loop closures still in flight on the other topic (unless a later loop closure already arrived); [0.0, 60.0]
+    # s; how long a complete group waits for loop closures still in flight on the other topic (unless a later loop closure already arrived; time spent in updates does not count); [0.0, 60.0]
     reorder_window: 0.2
     # s; period of the diagnostics message; [0.01, 3600.0]
     diagnostics_period: 1.0
     # directory ~/save writes to ('' = $ROS_HOME/robust_backend, default ~/.ros/robust_backend)
     output_dir: ""
+    # [ro] file (JSON, graph g2o beside it) the node keeps its graph and decisions in, written atomically every persist_period and on shutdown ('' = off)
+    persist_path: ""
+    # s; how often the graph is persisted while it changes; [0.05, 86400.0]
+    persist_period: 5.0
+    # [ro] start from this persisted graph (a persist_path file; a missing file means start empty) ('' = start empty)
+    initial_graph: ""
     isam2:
       # [ro] iSAM2 relinearization threshold; [0.0, 100.0]
       relinearize_threshold: 0.1
@@ -31,6 +37,8 @@
       relinearize_skip: 1
       # [ro] extra iSAM2 iterations after an update that added or removed loop closures; [0, 100]
       extra_iterations: 2
+      # [ro] full relinearisations (batch Gauss-Newton steps over the whole graph) when the queue is flushed (end of stream, idle) and the graph changed: iSAM2's threshold leaves the robust modes' many small moves unconverged (0 = off); [0, 100]
+      final_relinearizations: 2
     markers:
       # m; width of the loop-closure lines; [0.0, 100.0]
       line_width: 0.05
@@ -51,3 +59,24 @@
       phi: 1.0
       # [ro] DCS: a loop closure is accepted iff its scale >= this
       threshold: 0.5
+    rrr:
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      cluster_window: -1
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      odometry_rate: 5.0
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      place_recognition_rate: 1.0
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      chi2_quantile: 0.95
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      intra_iterations: 4
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      joint_iterations: 4
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      joint_test: "rrr"
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      max_clusters_per_update: 10
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      max_solves_per_update: 4
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      retest_ratio: 0.5

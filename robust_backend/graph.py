@@ -10,6 +10,7 @@ been idle for a while: :meth:`Backend.flush`).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -37,8 +38,34 @@ REJECT_REASONS = (
     "future_keyframe",
     "duplicate",
     "out_of_order_stamp",
+    "out_of_range",
+    "bad_keyframe_id",
     "solver_error",
 )
+
+# Sanity bounds (issue 8). An edge beyond them is refused as out_of_range: iSAM2's system
+# becomes indeterminate long before float overflow (measured: one 1e4 m odometry step, or a loop
+# closure of information 1e16; the datasets' largest relative translation is 22 m, Bovisa).
+MAX_TRANSLATION = 1e3  # m, of a relative pose
+MAX_INFORMATION = 1e12  # largest eigenvalue of an edge's information
+# An update whose estimate is not finite or leaves this box (m) is a solver fault: rolled back.
+MAX_ESTIMATE = 1e9
+MAX_KEYFRAME_ID = 2 ** 56 - 1  # a GTSAM symbol's index has 56 bits
+
+
+class SolverFault(RuntimeError):
+    """An iSAM2 update that failed or produced an unusable estimate (rolled back, solver_error)."""
+
+
+@dataclass
+class _Transaction:
+    """What an update needs to be undone: the graph size, factors it removed, the book-keeping."""
+
+    size: int
+    estimate: gtsam.Values
+    lc_factor_indices: Dict[int, List[int]]
+    in_graph: set
+    removed: Dict[int, object] = field(default_factory=dict)  # slot -> factor removed by the update
 
 
 @dataclass
@@ -50,6 +77,13 @@ class BackendSettings:
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 1
     extra_iterations: int = 2  # extra iSAM2 iterations after an update that changed loop closures
+    # Full relinearisations at flush (end of a stream, live idle), when the graph changed since the
+    # last one: every factor is relinearised at the current estimate (one batch Gauss-Newton step,
+    # as a fresh iSAM2 over the same factors). iSAM2 leaves a variable at its old linearisation
+    # point until its delta passes relinearize_threshold, and the many small moves the robust
+    # modes make (SC's switches, the poses they release) never do: Manhattan + 1000 random
+    # outliers, SC 1.97 m incremental -> 1.17 m after one such step (the batch optimum 1.16 m).
+    final_relinearizations: int = 2
     prior_sigma: float = 1e-4  # the first keyframe is anchored at the origin
     max_refresh_rounds: int = 5  # for modes that swap factors after an update (MM)
 
@@ -89,10 +123,7 @@ class Backend:
     # ----------------------------------------------------------------- state
     def reset(self) -> None:
         """Forget everything (the node's ~/reset)."""
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.settings.relinearize_threshold)
-        params.relinearizeSkip = self.settings.relinearize_skip
-        self.isam = gtsam.ISAM2(params)
+        self.isam = self._new_isam()
         # Keep a Python wrapper of iSAM2's own linearisation point alive: pybind11 passes the
         # `const Values&` of a Python factor's (gtsam.CustomFactor, SC) callback by *copy* unless
         # that C++ object already has a Python wrapper, i.e. it would copy the whole estimate on
@@ -104,6 +135,7 @@ class Backend:
         self.odometry: List[Edge] = []
         self.loop_closures: Dict[int, LoopClosure] = {}
         self._seen: set = set()
+        self.arrivals: List[Edge] = []  # every accepted edge in submission order (persist.py replays them)
         # (group, edge, loop closure or None), in arrival order
         self._queue: List[Tuple[int, Edge, Optional[LoopClosure]]] = []
         self._next_group = 0
@@ -114,6 +146,16 @@ class Backend:
         self.decisions: Dict[int, Decision] = {}
         self.updates = 0
         self.rejected.clear()
+        self._isolated: set = set()  # loop closures refused by the solver (solver_error), never re-decided
+        self.faults: List[str] = []  # one line per solver fault (rolled back), newest last
+        self._tx: Optional[_Transaction] = None
+        self._relinearized_at = 0  # self.updates at the last final relinearization
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.settings.relinearize_threshold)
+        params.relinearizeSkip = self.settings.relinearize_skip
+        return gtsam.ISAM2(params)
 
     @property
     def dim(self) -> int:
@@ -133,12 +175,25 @@ class Backend:
 
     def _submit(self, edge: Edge) -> int | None:
         dof = tangent_dim(self.dim)
-        if edge.dim != self.dim or np.shape(edge.information) != (dof, dof):
+        if not all(_is_id(k) for k in (edge.source, edge.target)):
+            raise EdgeRejected("bad_keyframe_id", f"edge {edge.source!r}->{edge.target!r}: keyframe ids must be integers")
+        pose_type = gtsam.Pose2 if self.dim == 2 else gtsam.Pose3
+        if not isinstance(edge.measurement, pose_type) or np.shape(edge.information) != (dof, dof):
             raise EdgeRejected("wrong_dimension", f"edge {edge.source}->{edge.target} is {edge.dim}D, graph is {self.dim}D")
-        if not pose_is_finite(edge.measurement) or not np.all(np.isfinite(edge.information)):
-            raise EdgeRejected("not_finite", f"edge {edge.source}->{edge.target} has a NaN/inf value")
+        try:
+            finite = (pose_is_finite(edge.measurement) and bool(np.all(np.isfinite(np.asarray(edge.information, dtype=float))))
+                      and math.isfinite(float(edge.stamp)))
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
+            raise EdgeRejected("not_finite", f"edge {edge.source}->{edge.target} has a NaN/inf (or non-numeric) value")
+        if edge.stamp < 0:
+            raise EdgeRejected("out_of_range", f"edge {edge.source}->{edge.target} is stamped {edge.stamp} s, before 0")
         if not is_positive_definite(edge.information):
             raise EdgeRejected("not_positive_definite", f"edge {edge.source}->{edge.target}: information is not symmetric positive definite")
+        if not _in_range(edge):
+            raise EdgeRejected("out_of_range", f"edge {edge.source}->{edge.target}: translation beyond {MAX_TRANSLATION:g} m "
+                                               f"or information beyond {MAX_INFORMATION:g}")
         if edge.source == edge.target:
             raise EdgeRejected("self_loop", f"edge {edge.source}->{edge.target} is a self-loop")
         signature = (edge.kind, edge.source, edge.target, tuple(np.round(pose_vector(edge.measurement), 9)))
@@ -149,6 +204,7 @@ class Backend:
         else:
             index = self._submit_loop_closure(edge)
         self._seen.add(signature)
+        self.arrivals.append(edge)
         return index
 
     def _unknown(self, keyframe: int) -> EdgeRejected:
@@ -157,6 +213,14 @@ class Backend:
         return EdgeRejected("unknown_keyframe", f"keyframe {keyframe} is unknown")
 
     def _submit_odometry(self, edge: Edge) -> None:
+        creates = ([edge.source] if not self.keyframe_ordinal else []) + (
+            [edge.target] if edge.target not in self.keyframe_ordinal else [])
+        if self.keyframe_ordinal and edge.source not in self.keyframe_ordinal:
+            raise self._unknown(edge.source)
+        for k in creates:
+            if not 0 <= k <= MAX_KEYFRAME_ID:
+                raise EdgeRejected("bad_keyframe_id", f"odometry {edge.source}->{edge.target}: a new keyframe id must "
+                                                      f"be within [0, {MAX_KEYFRAME_ID}]")
         if not self.keyframe_ordinal:
             self._create_keyframe(edge.source, edge.stamp)
         if edge.source not in self.keyframe_ordinal:
@@ -166,7 +230,10 @@ class Backend:
             raise EdgeRejected("out_of_order_stamp", f"odometry {edge.source}->{edge.target} stamped {edge.stamp:.3f} s, before the newest keyframe ({newest_stamp:.3f} s)")
         if edge.target not in self.keyframe_ordinal:
             self._create_keyframe(edge.target, edge.stamp)
-        group = self._group_of(edge.target)
+        # never a group already folded: after an idle flush folded part of a group (or for odometry
+        # between old keyframes) the group of the target is behind, and queue order must stay group
+        # order, else a later update would fold a loop closure before the odometry creating its keyframe
+        group = max(self._group_of(edge.source), self._group_of(edge.target), self._next_group)
         self._queue.append((group, edge, None))
         return None
 
@@ -210,12 +277,72 @@ class Backend:
         return self._update(self._queue[0][0])
 
     def flush(self) -> List[UpdateReport]:
-        """Fold everything queued (end of a stream, or the live node's idle timeout)."""
+        """Fold everything queued (end of a stream, or the live node's idle timeout), let the mode
+        finish, then converge the estimate (``final_relinearizations`` full relinearisations)."""
         reports = []
         while self._queue:
             reports.append(self._update(self._queue[0][0]))
         reports.extend(self._finish_mode())
+        reports.extend(self._final_relinearization())
         return reports
+
+    def _final_relinearization(self) -> List[UpdateReport]:
+        """``final_relinearizations`` full relinearisations (see BackendSettings), only when the
+        graph changed since the last ones; a report (no new group) when decisions changed."""
+        if self.updates == self._relinearized_at or not self.settings.final_relinearizations:
+            return []
+        start = time.perf_counter()
+        faults = len(self.faults)
+        done = 0
+        for _ in range(self.settings.final_relinearizations):
+            if not self._relinearize_all():
+                break
+            done += 1
+        self._relinearized_at = self.updates
+        if not done:
+            return []
+        changed = self._update_decisions([])
+        if not changed:
+            return []
+        return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
+                             self._faults_since(faults))]
+
+    def _relinearize_all(self) -> bool:
+        """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
+        (factor slots renumbered), kept only when it succeeds with a sane estimate; then the mode's
+        refresh (MM's components at the new estimate)."""
+        try:
+            current = self.isam.getFactorsUnsafe()
+            graph = gtsam.NonlinearFactorGraph()
+            old_slots: List[int] = []
+            for slot in range(current.size()):
+                if current.exists(slot):
+                    graph.add(current.at(slot))
+                    old_slots.append(slot)
+            if not old_slots:
+                return False
+            values = gtsam.Values(self._estimate)
+            used = set(graph.keyVector())
+            for key in list(values.keys()):
+                if key not in used:
+                    values.erase(key)
+            isam = self._new_isam()
+            theta_ref = isam.getLinearizationPoint()
+            result = isam.update(graph, values)
+            estimate = isam.calculateEstimate()
+            if not self._estimate_is_sane(estimate, values):
+                raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
+        except Exception as err:  # keep the incremental solution
+            self._fault(f"final relinearization failed, kept the incremental estimate: {_text(err)}")
+            return False
+        moved = dict(zip(old_slots, (int(i) for i in result.getNewFactorsIndices())))
+        self.isam, self._theta_ref = isam, theta_ref
+        self._lc_factor_indices = {lc: [moved[s] for s in slots if s in moved]
+                                   for lc, slots in self._lc_factor_indices.items()}
+        self._estimate = estimate
+        self._refresh_mode()
+        self._poses = None
+        return True
 
     def run(self, edges) -> List[UpdateReport]:
         """Offline: submit every edge in order, update as groups complete, then flush."""
@@ -236,24 +363,28 @@ class Backend:
         self._queue = [entry for entry in self._queue if entry[0] != group]
         self._next_group = group + 1
 
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        new_poses: Dict[int, Pose] = {}
-        keyframes = 0
-        new_lcs: List[LoopClosure] = []
-        for _, edge, lc in batch:
-            if lc is None:
-                keyframes += self._add_odometry(edge, graph, values, new_poses)
-            else:
-                new_lcs.append(lc)
+        odometry = [edge for _, edge, lc in batch if lc is None]
+        new_lcs = [lc for _, _, lc in batch if lc is not None]
+        faults = len(self.faults)
+        try:
+            graph, values, keyframes = self._odometry_graph(odometry)
+        except Exception as err:  # e.g. its source keyframe was left out by an earlier fault
+            self._fault(f"group {group}: odometry cannot be built, left out: {_text(err)}")
+            self.rejected["solver_error"] += 1
+            graph, values, keyframes, odometry = gtsam.NonlinearFactorGraph(), gtsam.Values(), 0, []
 
         view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
-        selection = self.mode.select(new_lcs, view)
-        changed = self._apply(graph, values, selection, [lc.index for lc in new_lcs])
+        try:
+            selection = self.mode.select(new_lcs, view)
+        except Exception as err:  # a mode's own solve (RRR) failed: its new loop closures are refused
+            self._fault(f"group {group}: {self.mode.name}.select failed: {_text(err)}")
+            selection = Selection()
+            self._isolate([lc.index for lc in new_lcs])
+        changed = self._apply(graph, values, selection, [lc.index for lc in new_lcs], odometry)
         self.updates += 1
-        self.odometry.extend(edge for _, edge, lc in batch if lc is None)
+        self.odometry.extend(odometry)
         return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
-                            time.perf_counter() - start, changed)
+                            time.perf_counter() - start, changed, self._faults_since(faults))
 
     def _finish_mode(self) -> List[UpdateReport]:
         """End of a stream: apply what the mode still has to decide (RRR's open clusters), one
@@ -265,15 +396,146 @@ class Backend:
             selection = self.mode.finish(view)
             if selection.empty():
                 break
+            faults = len(self.faults)
             changed = self._apply(gtsam.NonlinearFactorGraph(), gtsam.Values(), selection, [])
             self.updates += 1
             reports.append(UpdateReport(self._next_group, 0, len(selection.add), len(selection.remove),
-                                        time.perf_counter() - start, changed))
+                                        time.perf_counter() - start, changed, self._faults_since(faults)))
         return reports
 
-    def _apply(self, graph, values, selection: Selection, touched: List[int]) -> List[int]:
+    def _apply(self, graph, values, selection: Selection, touched: List[int], odometry: List[Edge] = ()) -> List[int]:
+        """One iSAM2 update (see :meth:`_apply_unsafe`) that never raises.
+
+        A failed update (any GTSAM exception: indeterminate system, NaN error; or an estimate that
+        is not finite / leaves MAX_ESTIMATE) is rolled back to the last good graph and values. Then
+        the offending factors are isolated: the group goes in without its new loop closures, and
+        these one at a time; a loop closure that still fails is refused (rejected, ``solver_error``).
+        Odometry that fails on its own is retried once with unit information (counted too)."""
+        try:
+            return self._transaction(graph, values, selection, touched)
+        except Exception as err:
+            self._fault(f"update of {graph.size()} factors + {len(selection.add)} loop closures failed, "
+                        f"rolled back: {_text(err)}")
+        rest = Selection(add=[], remove=list(selection.remove), decided=list(selection.decided))
+        changed: List[int] = []
+        try:
+            changed = self._transaction(graph, values, rest, [])
+        except Exception as err:
+            if not odometry:
+                self._fault(f"update failed without its new loop closures too, rolled back: {_text(err)}")
+                self.rejected["solver_error"] += 1
+            else:
+                try:
+                    fallback, fallback_values, _ = self._odometry_graph(odometry, fallback=True)
+                    changed = self._transaction(fallback, fallback_values, rest, [])
+                    self._fault(f"odometry {odometry[0].source}..{odometry[-1].target} failed ({_text(err)}); "
+                                f"folded with unit information instead")
+                except Exception as err2:
+                    self._fault(f"odometry {odometry[0].source}..{odometry[-1].target} failed even with unit "
+                                f"information, left out: {_text(err2)}")
+                self.rejected["solver_error"] += 1
+        empty = gtsam.NonlinearFactorGraph()
+        for index in selection.add:
+            try:
+                changed += self._transaction(empty, gtsam.Values(), Selection(add=[index]), [index])
+            except Exception as err:
+                edge = self.loop_closures[index].edge
+                self._fault(f"loop closure {index} ({edge.source} -> {edge.target}) isolated: {_text(err)}")
+                changed += self._isolate([index])
+        return changed
+
+    def _transaction(self, graph, values, selection: Selection, touched: List[int]) -> List[int]:
+        """:meth:`_apply_unsafe`, rolled back (and re-raised) when it fails."""
+        tx = _Transaction(self.isam.getFactorsUnsafe().size(), self._estimate, dict(self._lc_factor_indices),
+                          set(self._in_graph))
+        self._tx = tx
+        try:
+            return self._apply_unsafe(graph, values, selection, touched)
+        except Exception:
+            self._rollback(tx)
+            raise
+        finally:
+            self._tx = None
+
+    def _isam_update(self, graph, values, remove: List[int]):
+        """iSAM2 update that remembers the factors it removes (for a rollback)."""
+        if self._tx is not None and remove:
+            factors = self.isam.getFactorsUnsafe()
+            for slot in remove:
+                if slot not in self._tx.removed and factors.exists(slot):
+                    self._tx.removed[slot] = factors.at(slot)
+        return self.isam.update(graph, values, remove)
+
+    def _rollback(self, tx: _Transaction) -> None:
+        """A new iSAM2 from the factors in the graph before the failed update (those it removed put
+        back, those it added dropped) and the last good estimate; factor slots are renumbered."""
+        current = self.isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        old_slots: List[int] = []
+        for slot in range(tx.size):
+            factor = tx.removed.get(slot)
+            if factor is None and slot < current.size() and current.exists(slot):
+                factor = current.at(slot)
+            if factor is not None:
+                graph.add(factor)
+                old_slots.append(slot)
+        values = gtsam.Values(tx.estimate)
+        used = set(graph.keyVector())
+        for key in list(values.keys()):
+            if key not in used:
+                values.erase(key)
+        self.isam = self._new_isam()
+        self._theta_ref = self.isam.getLinearizationPoint()
+        result = self.isam.update(graph, values)
+        moved = dict(zip(old_slots, (int(i) for i in result.getNewFactorsIndices())))
+        self._lc_factor_indices = {lc: [moved[s] for s in slots if s in moved]
+                                   for lc, slots in tx.lc_factor_indices.items()}
+        self._in_graph = set(tx.in_graph)
+        self._estimate = self.isam.calculateEstimate()
+        self._poses = None
+
+    def _estimate_is_sane(self, estimate: gtsam.Values, new_values: gtsam.Values) -> bool:
+        """Every pose, and every other variable this update created (a switch...), finite and
+        within MAX_ESTIMATE (one vectorised read of the poses; the new non-pose variables by key)."""
+        try:
+            poses = (gtsam.utilities.extractPose2(estimate) if self.dim == 2
+                     else gtsam.utilities.extractPose3(estimate))
+            numbers = [poses.ravel()]
+            for key in new_values.keys():
+                if gtsam.Symbol(key).chr() != ord("x"):
+                    numbers.append(_value_numbers(estimate, key))
+            flat = np.concatenate(numbers)
+        except Exception:
+            return False
+        return bool(np.all(np.isfinite(flat))) and (flat.size == 0 or float(np.abs(flat).max()) <= MAX_ESTIMATE)
+
+    def _fault(self, message: str) -> None:
+        log.error("solver fault: %s [solver_error]", message)
+        self.faults.append(message)
+
+    def _faults_since(self, n: int) -> Optional[str]:
+        return "; ".join(self.faults[n:]) or None
+
+    def _isolate(self, indices: List[int]) -> List[int]:
+        """Loop closures the solver cannot take: rejected for good and counted as solver_error."""
+        for index in indices:
+            self._isolated.add(index)
+            self._in_graph.discard(index)
+            self._lc_factor_indices.pop(index, None)
+            self.decisions[index] = Decision(State.REJECTED, 0.0)
+            self.rejected["solver_error"] += 1
+        return list(indices)
+
+    def _apply_unsafe(self, graph, values, selection: Selection, touched: List[int]) -> List[int]:
         """One iSAM2 update: the group's new factors plus the selection's loop closures in, the
-        removed ones out; then re-decide what was touched. Returns the changed decisions."""
+        removed ones out; then re-decide what was touched. Returns the changed decisions.
+        ``graph`` and ``values`` are not modified (a retry reuses them)."""
+        base = graph
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(base)
+        values = gtsam.Values(values)
+        selection = Selection([i for i in selection.add if i not in self._isolated], list(selection.remove),
+                              list(selection.decided))
         factor_owner: List[Optional[int]] = [None] * graph.size()
         for index in selection.add:
             lc = self.loop_closures[index]
@@ -287,7 +549,7 @@ class Backend:
             remove.extend(self._lc_factor_indices.pop(index, []))
             self._in_graph.discard(index)
 
-        result = self.isam.update(graph, values, remove)
+        result = self._isam_update(graph, values, remove)
         self._record_factor_indices(result, factor_owner)
         self._in_graph.update(selection.add)
         if selection.add or selection.remove:
@@ -295,8 +557,23 @@ class Backend:
                 self.isam.update()
         self._estimate = self.isam.calculateEstimate()
         self._refresh_mode()
+        if not self._estimate_is_sane(self._estimate, values):
+            raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m (ill-conditioned update)")
         self._poses = None
         return self._update_decisions(touched + list(selection.add) + list(selection.remove) + list(selection.decided))
+
+    def _odometry_graph(self, odometry: List[Edge], fallback: bool = False):
+        """Factors and initial values of a group's odometry; (graph, values, keyframes created).
+        ``fallback``: unit information instead of the edges' own (after a solver fault)."""
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        new_poses: Dict[int, Pose] = {}
+        keyframes = 0
+        for edge in odometry:
+            if fallback:
+                edge = Edge(edge.source, edge.target, edge.measurement, np.eye(tangent_dim(self.dim)), edge.kind, edge.stamp)
+            keyframes += self._add_odometry(edge, graph, values, new_poses)
+        return graph, values, keyframes
 
     def _add_odometry(self, edge: Edge, graph, values, new_poses: Dict[int, Pose]) -> int:
         """Odometry factor, and the new keyframe's initial guess composed from its source."""
@@ -304,6 +581,8 @@ class Backend:
         for keyframe in (edge.source, edge.target):
             if keyframe in new_poses or self._estimate.exists(pose_key(keyframe)):
                 continue
+            if keyframe == edge.source and self.keyframe_ordinal.get(keyframe) != 0:  # never silently re-anchor
+                raise SolverFault(f"odometry {edge.source}->{edge.target}: keyframe {keyframe} is not in the graph yet")
             if keyframe == edge.source:  # only the very first keyframe: anchor it
                 pose = self._identity()
                 noise = gtsam.noiseModel.Isotropic.Sigma(tangent_dim(self.dim), self.settings.prior_sigma)
@@ -342,7 +621,7 @@ class Backend:
                 for f in factors:
                     graph.add(f)
                     owners.append(index)
-            result = self.isam.update(graph, gtsam.Values(), remove)
+            result = self._isam_update(graph, gtsam.Values(), remove)
             self._record_factor_indices(result, owners)
             self._estimate = self.isam.calculateEstimate()
 
@@ -360,6 +639,8 @@ class Backend:
         indices = self.loop_closures.keys() if self.mode.decisions_follow_estimate else touched
         changed = []
         for index in indices:
+            if index in self._isolated:
+                continue
             decision = self.mode.decide(self.loop_closures[index], self._estimate, index in self._in_graph)
             old = self.decisions.get(index)
             if old is None or old.state is not decision.state or abs(old.weight - decision.weight) > 1e-3:
@@ -379,3 +660,33 @@ class Backend:
 
     def in_graph(self, index: int) -> bool:
         return index in self._in_graph
+
+
+def _is_id(k) -> bool:
+    return isinstance(k, (int, np.integer)) and not isinstance(k, (bool, np.bool_))
+
+
+def _in_range(edge: Edge) -> bool:
+    """Translation and information within the sanity bounds (finite and PD already checked)."""
+    m = edge.measurement.matrix()
+    if float(np.abs(m[:-1, -1]).max()) > MAX_TRANSLATION:
+        return False
+    return float(np.linalg.eigvalsh(np.asarray(edge.information, dtype=float)).max()) <= MAX_INFORMATION
+
+
+def _value_numbers(values: gtsam.Values, key: int) -> np.ndarray:
+    """The numbers of one non-pose variable (a double or a vector; other types are not checked)."""
+    for read in (values.atDouble, values.atVector):
+        try:
+            return np.atleast_1d(np.asarray(read(key), dtype=float)).ravel()
+        except Exception:
+            continue
+    return np.zeros(0)
+
+
+def _text(err: BaseException) -> str:
+    """One line of an exception (GTSAM's messages run over several)."""
+    text = " ".join(str(err).split())
+    if len(text) > 160:
+        text = text[:157] + "..."
+    return f"{type(err).__name__}: {text}"

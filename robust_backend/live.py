@@ -11,8 +11,9 @@ run of the same stream:
   stamped after it has arrived, or once odometry has been quiet for ``reorder_window``);
 * a complete group is folded only when it is *settled*: a loop closure stamped after the group's
   last keyframe has arrived (the loop-closure topic is in stamp order, so nothing of the group
-  is still in flight), or ``reorder_window`` has passed since the group became complete (and
-  since the last update, during which the executor may have been starved of the GIL);
+  is still in flight), or ``reorder_window`` has passed since the group became complete, not
+  counting the time spent in updates (the executor may have been starved of the GIL then), so a
+  long window is waited once, not once per group behind a backlog;
 * after ``flush_timeout`` without any edge everything queued is folded (end of a stream).
 
 Pure Python and single-threaded: the node calls it from one worker thread, tests with a fake clock.
@@ -66,7 +67,7 @@ class LiveGraph:
         """Forget the stream (the Backend is reset by its owner)."""
         self.order: List[int] = []  # keyframe ids in creation order
         self._max_id: Optional[int] = None
-        self._group_started: Dict[int, float] = {}  # group -> arrival of its first keyframe
+        self._group_started: Dict[int, Tuple[float, float]] = {}  # group -> (arrival of its first keyframe, _busy then)
         self._held: List[Tuple[Edge, float]] = []
         self._next_group = 0
         self._lc_watermark = float("-inf")  # newest stamp of a loop closure received (queued or held)
@@ -74,6 +75,7 @@ class LiveGraph:
         self._last_arrival = float("-inf")
         self._last_odometry = float("-inf")
         self._last_update_end = float("-inf")
+        self._busy = 0.0  # s spent in updates so far
 
     # ------------------------------------------------------------ intake
     def offer(self, edge: Edge, now: float) -> List[Refusal]:
@@ -109,7 +111,7 @@ class LiveGraph:
         self.order.append(keyframe)
         self._max_id = keyframe if self._max_id is None else max(self._max_id, keyframe)
         group = self.group_of_ordinal(len(self.order) - 1)
-        self._group_started.setdefault(group, now)
+        self._group_started.setdefault(group, (now, self._busy))
 
     def _is_future(self, edge: Edge) -> bool:
         """Names a keyframe that does not exist yet but may: hold it rather than refuse it."""
@@ -156,8 +158,12 @@ class LiveGraph:
             t_end = self.backend.keyframe_stamp.get(self.order[last], 0.0)
             if self._lc_watermark > t_end:
                 return True
-        started = self._group_started.get(self._next_group + 1, now)
-        return now - self._quiet_since(started) >= self.settings.reorder_window
+        return self._open_time(now) >= self.settings.reorder_window
+
+    def _open_time(self, now: float) -> float:
+        """How long the next group has been complete, without the time spent in updates since."""
+        started, busy = self._group_started.get(self._next_group + 1, (now, self._busy))
+        return (now - started) - (self._busy - busy)
 
     def _hold_expires(self, held_at: float) -> float:
         """A held loop closure waits ``reorder_window`` of odometry silence after its arrival."""
@@ -187,7 +193,7 @@ class LiveGraph:
         if self._held:
             times.append(self._hold_expires(self._held[0][1]))
         if self.backend.complete_groups():
-            times.append(self._quiet_since(self._group_started.get(self._next_group + 1, now)) + w)
+            times.append(now + max(0.0, w - self._open_time(now)))
         if self.backend.pending() or self._held:
             times.append(self._quiet_since(self._last_arrival) + self.settings.flush_timeout)
         return min(times) if times else None
@@ -201,6 +207,7 @@ class LiveGraph:
         if action == "expire":
             result.refusals = self._expire(lambda e, t: now >= self._hold_expires(t))
             return result
+        began = self._clock()
         try:
             if action == "step":
                 report = self.backend.step()
@@ -213,6 +220,7 @@ class LiveGraph:
             self._next_group += 1
         finally:
             self._last_update_end = self._clock()
+            self._busy += max(0.0, self._last_update_end - began)
         if result.reports:
             self._next_group = max(self._next_group, max(r.group for r in result.reports) + 1)
         return result

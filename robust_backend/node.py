@@ -37,14 +37,14 @@ from msg_adapters.outputs import Status, decision_message, diagnostics_message, 
 from msg_adapters.types import rclpy_types
 
 from . import parameters as P
-from . import snapshot
+from . import persist, snapshot
 from .edges import Edge, EdgeKind
 from .graph import Backend
 from .live import FoldResult, LiveGraph, LiveSettings, Refusal
 from .robust import State
 
 RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "diagnostics_period", "output_dir",
-           "markers.line_width")
+           "markers.line_width", "persist_period")
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
 
@@ -121,6 +121,10 @@ class BackendNode(Node):
         self._dirty = False
         self._last_publish = float("-inf")
         self._stopping = threading.Event()
+        self._persist_path = os.path.expanduser(str(self.values.get("persist_path", "")))
+        self._persisted_key: Optional[Tuple[int, ...]] = None
+        self._last_persist = time.monotonic()
+        self._restore(os.path.expanduser(str(self.values.get("initial_graph", ""))))
         self._create_interfaces()
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -219,6 +223,11 @@ class BackendNode(Node):
         self.inbox.wake()
         if self.worker.is_alive():
             self.worker.join(timeout=10.0)
+        if self._persist_path:  # on shutdown: what arrived but was not taken yet, then the last write
+            with self._lock:
+                for arrival, edge in self.inbox.take(0.0):
+                    self.live.offer(edge, arrival)
+            self._maybe_persist(force=True)
 
     def _work(self) -> None:
         busy = False
@@ -262,6 +271,12 @@ class BackendNode(Node):
                 self._refresh_status(result)
         for r in refusals:
             self.get_logger().warning(f"refused {_describe(r.edge)}: {r.message} [{r.reason}]")
+        for report in result.reports:  # faults the Backend rolled back itself (counted in backend.rejected)
+            self.get_logger().debug(
+                f"update: group {report.group}, {report.keyframes} keyframes, +{report.loop_closures_added}/"
+                f"-{report.loop_closures_removed} loop closures, {report.seconds:.6f} s")
+            if report.error:
+                self.get_logger().error(f"solver fault, rolled back (the node goes on): {report.error} [solver_error]")
         if result.error:
             self._count("solver_error")
             self.get_logger().error(f"update failed (the node keeps running): {result.error} [solver_error]")
@@ -272,7 +287,58 @@ class BackendNode(Node):
             self.markers_pub.publish(outputs[1])
         if flushed:
             self.publish_diagnostics()
+        self._maybe_persist()
         return bool(result.reports) or result.action in ("step", "expire")
+
+    # ------------------------------------------------------ persistence
+    def _restore(self, path: str) -> None:
+        """initial_graph: replay a persisted graph before anything is subscribed (ConfigError if bad)."""
+        if not path:
+            return
+        if not os.path.exists(path):
+            self.get_logger().warning(f"initial_graph {path} does not exist yet: starting with an empty graph")
+            return
+        start = time.monotonic()
+        try:
+            doc = persist.read(path)
+            stats = persist.restore(self.live, doc)
+        except Exception as err:
+            raise ConfigError(f"initial_graph {path}: {type(err).__name__}: {err}") from None
+        if doc.get("mode") != self.mode_name or doc.get("update_every") != self.backend.settings.update_every:
+            self.get_logger().warning(f"initial_graph {path} was written by mode {doc.get('mode')}, update_every "
+                                      f"{doc.get('update_every')}; replayed into mode {self.mode_name}")
+        self.counters.update({k: int(v) for k, v in doc.get("node_counters", {}).items()})
+        self._persisted_key = self._persist_key()
+        self._dirty = True
+        self.get_logger().info(
+            f"restored {stats['edges']} edges from {path} ({stats['keyframes']} keyframes folded, "
+            f"{self.backend.pending()} edges queued, {stats['refused']} refused) in {time.monotonic() - start:.2f} s")
+
+    def _persist_key(self) -> Tuple[int, ...]:
+        return (self.backend.updates, len(self.backend.arrivals), self.backend.pending(),
+                sum(self.backend.rejected.values()), sum(self.counters.values()))
+
+    def _maybe_persist(self, force: bool = False) -> None:
+        """Write the graph to persist_path every persist_period (when it changed), or now (shutdown)."""
+        if not self._persist_path:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_persist < float(self.values["persist_period"]):
+            return
+        self._last_persist = now
+        try:
+            with self._lock:
+                key = self._persist_key()
+                if key == self._persisted_key:
+                    return
+                with self._stats_lock:
+                    counters = dict(self.counters)
+                doc = persist.document(self.backend, self.mode_name, counters)
+            persist.write(self._persist_path, doc)
+            self._persisted_key = key
+        except Exception as err:  # a full disk must not stop the node
+            self._count("persist_error")
+            self.get_logger().error(f"cannot persist the graph to {self._persist_path}: {type(err).__name__}: {err}")
 
     def _new_decisions(self, result: FoldResult) -> List[Tuple[bool, Any]]:
         """One message per loop closure whose accepted/rejected state is new or changed."""

@@ -185,3 +185,15 @@ def test_refusals_come_back_once_each():
     ]
     reasons = [r.reason for e in bad for r in live.offer(e, 0.0)]
     assert reasons == ["self_loop", "unknown_keyframe", "wrong_dimension"]
+
+
+def test_the_window_is_waited_once_not_once_per_group_behind_a_backlog():
+    live, clock = _live(settings=BackendSettings(update_every=2), window=5.0, flush=50.0)
+    for e in _odometry(7):  # keyframes 0..7: groups 0, 1, 2 complete, keyframe 7 starts group 3
+        live.offer(e, 0.0)
+    assert live.backend.complete_groups() == 3
+    assert live.due(4.9) is None
+    clock.t = 5.0
+    assert live.fold(5.0).action == "step"
+    assert live.due(5.0) == "step"  # group 1 has been complete just as long: no second window
+    assert live.next_deadline(5.0) == pytest.approx(5.0)
