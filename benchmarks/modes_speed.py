@@ -9,7 +9,7 @@ them alike, and each mode's fastest time is used. Prints one JSON object:
     {"settings": {...}, "results": {"manhattan": {"gauss": {"time_s": .., "ratio_to_gauss": 1.0,
       "rmse_m": .., "precision": .., "recall": .., ...}, "sc": {...}}, ...}}
 
-    python benchmarks/modes_speed.py [--datasets manhattan city10000] [--modes gauss sc mm dcs]
+    python benchmarks/modes_speed.py [--datasets manhattan city10000] [--modes gauss sc mm dcs rrr]
                                      [--outliers 1000] [--policy random] [--seed 1] [--repeat 1]
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ import sys
 
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
-from robust_backend.datasets.stream import robot_stream
 from robust_backend.evaluation.run import run_stream
+from robust_backend.evaluation.sources import dataset_input
 from robust_backend.graph import BackendSettings
 from robust_backend.robust import MODES
 
@@ -30,7 +30,7 @@ from robust_backend.robust import MODES
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--datasets", nargs="+", default=["manhattan", "city10000"])
-    p.add_argument("--modes", nargs="+", default=["gauss", "sc", "mm", "dcs"])
+    p.add_argument("--modes", nargs="+", default=["gauss", "sc", "mm", "dcs", "rrr"])
     p.add_argument("--outliers", type=int, default=1000)
     p.add_argument("--policy", default="random")
     p.add_argument("--group-size", type=int, default=10)
@@ -53,13 +53,13 @@ def main(argv=None) -> int:
         dataset = load(name, args.data)
         if args.outliers:
             dataset = inject(dataset, args.outliers, args.policy, group_size=args.group_size, seed=args.seed)
-        stream = robot_stream(dataset)
+        # the stream as `evaluate` scores it (through the message encoding), so the RMSEs agree
+        trial = dataset_input(dataset, args.outliers, args.policy, args.seed, args.group_size)
         settings = BackendSettings(dim=dataset.dim, update_every=args.update_every)
         best = {}
         for _ in range(args.repeat):
             for mode in modes:
-                out = run_stream(stream, mode, settings, params, dataset.ground_truth,
-                                 align=not dataset.ground_truth_in_graph_frame)
+                out = run_stream(trial.stream, mode, settings, params, trial.ground_truth, align=trial.align)
                 r = out.result
                 print(f"{name} {mode}: {r.time_s:.1f} s, RMSE {r.rmse_m:.3f} m", file=sys.stderr, flush=True)
                 if mode not in best or r.time_s < best[mode].time_s:

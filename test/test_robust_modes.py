@@ -148,6 +148,69 @@ def test_se3_variant_rejects_the_false_ones(mode):
     assert rmse < 0.3
 
 
+def _full_gauss_newton_step(backend):
+    """One Gauss-Newton step over the backend's whole graph (a fresh iSAM2 relinearising every
+    factor) from its estimate: the poses it reaches and the graph error before / after."""
+    factors = backend.isam.getFactorsUnsafe()
+    graph = gtsam.NonlinearFactorGraph()
+    for slot in range(factors.size()):
+        if factors.exists(slot):
+            graph.add(factors.at(slot))
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(0.0)
+    isam = gtsam.ISAM2(params)
+    isam.update(graph, backend.estimate())
+    after = isam.calculateEstimate()
+    return backend._read_poses(after), graph.error(backend.estimate()), graph.error(after)
+
+
+@pytest.mark.parametrize("mode", ["sc", "mm", "dcs"])
+def test_flush_leaves_a_converged_estimate(mode):
+    """After flush the estimate is a fixed point of Gauss-Newton on the final graph (the final
+    relinearisations): a further full step moves no pose by more than 1 mm. iSAM2 alone leaves
+    every variable that moved less than the relinearisation threshold at its old linearisation
+    point; with a threshold as coarse as 0.5 and no final relinearisation, SC is measurably off."""
+    poses = {}
+    for final in (2, 0):
+        ds = square_dataset(2)
+        backend = Backend(make_mode(mode, 2), BackendSettings(dim=2, update_every=4, relinearize_threshold=0.5,
+                                                              final_relinearizations=final))
+        backend.run(robot_stream(ds).edges)
+        stepped, before, after = _full_gauss_newton_step(backend)
+        est = backend.poses()
+        moved = max(np.hypot(p.x() - stepped[k].x(), p.y() - stepped[k].y()) for k, p in est.items())
+        poses[final] = (moved, before, after)
+        if final:
+            assert moved < 1e-3, (mode, moved)
+            assert before - after <= 1e-3 * max(before, 1.0)
+            isam = backend.isam
+            assert backend.flush() == [] and backend.isam is isam  # nothing changed: no new pass
+    if mode == "sc":
+        assert poses[0][0] > 10 * max(poses[2][0], 1e-4), poses  # the test can tell the difference
+
+
+def test_final_relinearization_keeps_the_graph_usable():
+    """After a final relinearisation (a rebuilt iSAM2, factor slots renumbered) the stream goes on:
+    MM keeps swapping components by slot, and the result equals an uninterrupted run's decisions."""
+    ds = square_dataset(2)
+    edges = robot_stream(ds).edges
+    half = len(edges) // 2
+    split = Backend(make_mode("mm", 2), BackendSettings(dim=2, update_every=4))
+    split.run(edges[:half])  # flushes: final relinearisation mid-stream
+    for e in edges[half:]:
+        split.submit(e)
+        while split.step() is not None:
+            pass
+    split.flush()
+    whole = Backend(make_mode("mm", 2), BackendSettings(dim=2, update_every=4))
+    whole.run(edges)
+    assert {i: d.state for i, d in split.decisions.items()} == {i: d.state for i, d in whole.decisions.items()}
+    assert rmse_xy(split.poses(), ds.ground_truth) < 0.3
+    live = {s for slots in split._lc_factor_indices.values() for s in slots}
+    factors = split.isam.getFactorsUnsafe()
+    assert live and all(factors.exists(s) for s in live)
+
+
 # ------------------------------------------------------------------ MM selection mechanics
 def _lc(index, source, target, z, info=INFO):
     return LoopClosure(index, Edge(source, target, z, info, EdgeKind.LOOP_CLOSURE))

@@ -25,7 +25,8 @@ and re-adds them through :meth:`factors` (now with the other noise model) and re
 ``BackendSettings.max_refresh_rounds`` rounds, until no selection flips. Between updates the
 graph therefore always holds the maximum-likelihood component at the estimate it was last
 solved for, as g2o's max-mixture edge re-selects in every ``computeError``; :meth:`decide`
-evaluates the selection at the current estimate.
+evaluates the selection at the current estimate. The same refresh follows each of the Backend's
+final full relinearisations at flush (``BackendSettings.final_relinearizations``).
 
 A new loop closure enters with the *null* component: its keyframe is new, so there is no
 estimate to select at yet, and the null component (information ``scale * Omega``) barely moves

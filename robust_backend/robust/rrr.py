@@ -6,16 +6,27 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
 * **intra-cluster**: odometry + the cluster alone, solved from odometry (batch Gauss-Newton, a few
   iterations, as RRR does). The whole cluster is rejected when the total chi2 exceeds its bound;
   otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good.
-* **inter-cluster**: the surviving links, jointly with the accepted clusters. Accepted when the
-  joint chi2 tests pass; otherwise the cluster with the worst consistency is dropped and the rest
-  tested again. The worst may be an already accepted cluster (it is then revoked: "reversing");
-  rejected clusters are tested again once the accepted set has changed and the live estimate has
-  moved towards them ("recovering").
+* **inter-cluster**: the surviving links, jointly with the accepted clusters (``rrr.joint_test``):
+  ``sum`` is RRR's pair of tests (the summed chi2 of all links in the solve, and the chi2 of the
+  whole solved graph, each under its bound); ``rrr`` (default) adds RRR's candidate condition (in
+  RRR a cluster enters the joint test only with a link within the per-link bound; here that is
+  checked in the joint solve itself, since a small candidate tested alone against a large
+  accepted set would otherwise pass on the accepted links' slack: Bicocca 0.025, one link at
+  chi2 188, 17.4 m RMSE with ``sum``, 1.18 m with ``rrr``); ``candidates`` / ``each`` also bound
+  each candidate's / every cluster's own sum (stricter than RRR). When the test fails the
+  cluster with the worst consistency index (its chi2 over its bound) is dropped and the rest
+  tested again. The worst may be an already accepted cluster (it is then revoked, "reversing",
+  and its factors leave iSAM2 through factor removal); rejected clusters are tested again once
+  the accepted set has changed and the live estimate has moved towards them ("recovering").
 
-Work per update is bounded (``rrr.max_clusters_per_update``, ``rrr.max_solves_per_update``); the
-joint solve covers only the part of the graph that the candidates can influence (see
-:func:`components`), starting from the live iSAM2 estimate. Clusters still open when the stream
-ends are tested by :meth:`RRRMode.finish`, which the graph calls at flush.
+Bounded work per update (the stream never waits for a backlog): at most
+``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
+``rrr.intra_iterations`` iterations over the cluster's odometry span each) and at most
+``rrr.max_solves_per_update`` joint solves (``rrr.joint_iterations`` iterations each) over only
+the part of the graph the candidates can influence (see :func:`components`), started from the live
+iSAM2 estimate; candidates over the budget wait for the next update, re-tests of rejected clusters
+only fill what is left of it. Clusters still open when the stream ends, and any backlog, are
+tested without the bound by :meth:`RRRMode.finish`, which the graph calls at flush.
 
 Conventions taken from the RRR code (github.com/ylatif/rrr, 2012): chi2 values are ``r^T Omega r``
 (twice GTSAM's factor error); a single link is tested with ``d - 1`` degrees of freedom and a set
@@ -45,6 +56,9 @@ log = logging.getLogger(__name__)
 #: The time span RRR's clustering threshold stands for (``t_g`` in the RRR code).
 CLUSTER_SECONDS = 10.0
 
+#: What the inter-cluster (joint) test bounds besides RRR's two sums (all links; whole graph).
+JOINT_TESTS = ("rrr", "sum", "candidates", "each")
+
 DEFAULTS: Dict[str, Any] = {
     "rrr.cluster_window": -1,  # keyframes; < 0: derived from the two rates below
     "rrr.odometry_rate": 5.0,  # Hz, Table II (real datasets; 0 for Manhattan, Ring, RingCity)
@@ -52,7 +66,7 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.chi2_quantile": 0.95,
     "rrr.intra_iterations": 4,  # Gauss-Newton iterations of the intra-cluster solve
     "rrr.joint_iterations": 4,  # ... of the inter-cluster (joint) solve
-    "rrr.joint_per_cluster": True,  # joint test also bounds each cluster's own error
+    "rrr.joint_test": "rrr",  # rrr | sum | candidates | each: see RRRMode._joint
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
@@ -66,17 +80,6 @@ def _integer(key: str, value: Any, low: int) -> int:
     return int(x)
 
 
-def _boolean(key: str, value: Any) -> bool:
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in ("true", "1", "yes"):
-        return True
-    if text in ("false", "0", "no"):
-        return False
-    raise ValueError(f"parameter {key}: expected true/false, got {value!r}")
-
-
 _VALIDATORS = {
     "rrr.cluster_window": lambda k, v: _integer(k, v, -1),
     "rrr.odometry_rate": lambda k, v: P.number(k, v, low=0.0),
@@ -84,7 +87,7 @@ _VALIDATORS = {
     "rrr.chi2_quantile": lambda k, v: P.number(k, v, low=0.0, high=1.0, low_open=True, high_open=True),
     "rrr.intra_iterations": lambda k, v: _integer(k, v, 1),
     "rrr.joint_iterations": lambda k, v: _integer(k, v, 1),
-    "rrr.joint_per_cluster": _boolean,
+    "rrr.joint_test": lambda k, v: P.choice(k, v, JOINT_TESTS),
     "rrr.max_clusters_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
@@ -214,15 +217,16 @@ def components(intervals: Sequence[Tuple[int, int]], wanted: Iterable[int]) -> L
     the graph they make, keeping only the pieces that hold one of ``wanted``.
 
     An odometry edge that no loop spans is a bridge: the least-squares problem splits there, so a
-    joint test needs only the pieces the candidates are in (two spans overlap when they share an
-    odometry edge; a shared pose alone is a cut vertex, which also splits the problem).
+    joint test needs only the pieces the candidates are in. Pieces never share a pose: two spans
+    that only touch (one ends where the other starts) are one piece, since the joint solve holds
+    each pose once (a shared pose is a cut vertex, so splitting there would also be exact).
     """
     order = sorted(range(len(intervals)), key=lambda i: intervals[i])
     pieces: List[List[int]] = []
     reach = -math.inf
     for i in order:
         lo, hi = intervals[i]
-        if not pieces or lo >= reach:
+        if not pieces or lo > reach:
             pieces.append([i])
             reach = hi
         else:
@@ -238,6 +242,7 @@ class JointResult:
 
     errors: Dict[int, float]
     links: Dict[int, int]
+    best_link: Dict[int, float]  # the smallest chi2 of one of its links
     piece: Dict[int, int]  # which piece of the graph each cluster was solved in
     total: float
     ok: bool
@@ -515,6 +520,12 @@ class RRRMode(RobustMode):
         the worst of all, breaks its own bound, and the candidates in its piece of the graph hold
         more links than it does: more evidence against it than for it."""
         index = {cid: result.errors[cid] / self._set_bound(result.links[cid]) for cid in result.errors}
+        if self.config["rrr.joint_test"] == "rrr":
+            # RRR's candidates are the clusters with a link within the per-link bound: one without
+            # any is the first to go
+            incompatible = [c for c in candidates if result.best_link[c] >= self.link_bound]
+            if incompatible:
+                return max(incompatible, key=index.__getitem__)
         worst = max(index, key=index.__getitem__)
         if worst not in candidates and index[worst] > 1.0:
             piece = result.piece[worst]
@@ -525,7 +536,7 @@ class RRRMode(RobustMode):
 
     def _joint(self, candidates: List[int], view: GraphView) -> JointResult:
         """Solve odometry + accepted + candidates on the graph pieces the candidates touch, from
-        the live estimate, and apply RRR's joint tests there."""
+        the live estimate, and apply the joint tests there (``rrr.joint_test``, module doc)."""
         self.stats["joint_solves"] += 1
         ids = self._accepted + candidates
         spans = [self._span(self.clusters[c].good) for c in ids]
@@ -548,17 +559,24 @@ class RRRMode(RobustMode):
         result = self._solve(graph, values, self.config["rrr.joint_iterations"])
         if result is None:
             return JointResult({c: math.inf for c in involved}, {c: len(self.clusters[c].good) for c in involved},
-                               piece_of, math.inf, False)
-        errors = {c: sum(2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good) for c in involved}
+                               {c: math.inf for c in involved}, piece_of, math.inf, False)
+        link_chi2 = {c: [2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good] for c in involved}
+        errors = {c: sum(v) for c, v in link_chi2.items()}
+        best_link = {c: min(v) for c, v in link_chi2.items()}
         links = {c: len(self.clusters[c].good) for c in involved}
         total = 2.0 * graph.error(result)
         n_links = sum(links.values())
         all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
         ok = (sum(errors.values()) < self._set_bound(n_links)
               and total < chi2_quantile(self.quantile, self.dof * (self._odometry_count() + all_links) - 1))
-        if ok and self.config["rrr.joint_per_cluster"]:
+        test = self.config["rrr.joint_test"]
+        if ok and test == "rrr":
+            ok = all(best_link[c] < self.link_bound for c in candidates)
+        elif ok and test == "candidates":
+            ok = all(errors[c] < self._set_bound(links[c]) for c in candidates)
+        elif ok and test == "each":
             ok = all(errors[c] < self._set_bound(links[c]) for c in involved)
-        return JointResult(errors, links, piece_of, total, ok)
+        return JointResult(errors, links, best_link, piece_of, total, ok)
 
     def _set_bound(self, links: int) -> float:
         """RRR's bound for the summed chi2 of ``links`` loop closures: dof = d * links - 1."""

@@ -1,0 +1,105 @@
+"""RRR on the paper's real and Ring datasets: Bovisa-04/06, the 41 Bicocca variants, Ring, RingCity.
+
+Every trial is one `evaluate` run (``--mode rrr --json FILE`` plus the dataset's RRR parameters,
+below), so each writes the same JSON record `evaluate --json` does (into ``--records DIR`` when
+given). Prints one JSON object with the per-trial numbers and the summaries the paper reports:
+
+    {"params": {...}, "trials": {"bovisa04": {...}, ...},
+     "summary": {"bovisa04_rmse_m": .., "bovisa06_rmse_m": .., "bicocca_mean_rmse_m": ..,
+                 "bicocca_median_rmse_m": .., "ring_accepted": .., "ringcity_true_rejected": ..}}
+
+    python benchmarks/rrr_datasets.py [--sets bovisa bicocca ring ringcity] [--records DIR]
+                                      [--bicocca 0.000 0.500 ...] [--param rrr.KEY=VALUE ...]
+
+RRR's parameters are the paper's (Table II): odometry rate 5 Hz and place-recognition rate 1 Hz for
+the real datasets (cluster window 10 s * 5 / 1 = 50 keyframes), odometry rate 0 for Ring and
+RingCity (every loop closure its own cluster); chi2 quantile 0.95. ``--param`` adds to all trials.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+from typing import Dict, List
+
+from robust_backend.datasets.catalogue import BICOCCA_VARIANTS
+from robust_backend.tools import evaluate
+
+#: Table II of the paper, per dataset family.
+TABLE_II = {
+    "real": ["rrr.odometry_rate=5", "rrr.place_recognition_rate=1"],
+    "synthetic": ["rrr.odometry_rate=0", "rrr.place_recognition_rate=1"],
+}
+
+
+def trial(dataset: str, family: str, extra: List[str], records: str) -> Dict:
+    name = dataset.replace("/", "_")
+    path = os.path.join(records, f"rrr_{name}.json")
+    argv = ["--dataset", dataset, "--mode", "rrr", "--quiet", "--json", path]
+    for p in TABLE_II[family] + extra:
+        argv += ["--param", p]
+    stdout = sys.stdout
+    sys.stdout = sys.stderr  # evaluate prints its table; keep stdout for the JSON
+    try:
+        evaluate.main(argv)
+    finally:
+        sys.stdout = stdout
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sets", nargs="+", default=["bovisa", "bicocca", "ring", "ringcity"],
+                   choices=["bovisa", "bicocca", "ring", "ringcity"])
+    p.add_argument("--bicocca", nargs="+", default=list(BICOCCA_VARIANTS), help="Bicocca variants")
+    p.add_argument("--records", help="directory for the per-trial evaluate --json records")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE")
+    args = p.parse_args(argv)
+    records = args.records or tempfile.mkdtemp(prefix="rrr_datasets_")
+    os.makedirs(records, exist_ok=True)
+
+    todo = []
+    if "bovisa" in args.sets:
+        todo += [("bovisa04", "real"), ("bovisa06", "real")]
+    if "bicocca" in args.sets:
+        todo += [(f"bicocca/{v}", "real") for v in args.bicocca]
+    if "ring" in args.sets:
+        todo.append(("ring", "synthetic"))
+    if "ringcity" in args.sets:
+        todo.append(("ringcity", "synthetic"))
+
+    trials: Dict[str, Dict] = {}
+    for dataset, family in todo:
+        r = trial(dataset, family, args.param, records)
+        trials[dataset] = {k: r[k] for k in ("rmse_m", "accepted", "rejected", "loop_closures", "true_rejected",
+                                             "time_s", "max_update_s", "updates", "params")}
+        print(f"{dataset}: RMSE {r['rmse_m']:.3f} m, accepted {r['accepted']}/{r['loop_closures']}, "
+              f"{r['time_s']:.1f} s", file=sys.stderr, flush=True)
+
+    summary: Dict[str, float] = {}
+    for run in ("bovisa04", "bovisa06"):
+        if run in trials:
+            summary[f"{run}_rmse_m"] = round(trials[run]["rmse_m"], 3)
+    bicocca = [t["rmse_m"] for d, t in trials.items() if d.startswith("bicocca/")]
+    if bicocca:
+        summary["bicocca_trials"] = len(bicocca)
+        summary["bicocca_mean_rmse_m"] = round(statistics.mean(bicocca), 3)
+        summary["bicocca_median_rmse_m"] = round(statistics.median(bicocca), 3)
+        summary["bicocca_max_rmse_m"] = round(max(bicocca), 3)
+    if "ring" in trials:
+        summary["ring_accepted"] = trials["ring"]["accepted"]
+        summary["ring_rmse_m"] = round(trials["ring"]["rmse_m"], 3)
+    if "ringcity" in trials:  # no injected outliers: every rejection is of a true loop closure
+        summary["ringcity_true_rejected"] = trials["ringcity"]["true_rejected"]
+        summary["ringcity_rmse_m"] = round(trials["ringcity"]["rmse_m"], 3)
+    print(json.dumps({"params": {"table_ii": TABLE_II, "extra": args.param}, "records": records,
+                      "trials": trials, "summary": summary}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,318 @@
+"""RRR (robust_backend/robust/rrr.py) on real GTSAM: its chi2 bounds, its clusters, its two tests,
+and its decisions on the live iSAM2 graph (accepted links added, revoked links removed)."""
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from robust_backend.datasets.base import Dataset, classify
+from robust_backend.datasets.stream import robot_stream
+from robust_backend.edges import Edge
+from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.graph import Backend, BackendSettings
+from robust_backend.robust import State, make_mode
+from robust_backend.robust import rrr
+from robust_backend.robust.base import pose_key
+
+SIDE = 10  # poses per side of a square lap
+ODO_NOISE = (0.005, 0.005, 0.002)
+INFO = np.diag([1 / 0.01 ** 2, 1 / 0.01 ** 2, 1 / 0.004 ** 2])  # the noise, over-estimated twice
+
+
+# ------------------------------------------------------------------------------ a small world
+def _truth(n: int):
+    poses = [gtsam.Pose2()]
+    for k in range(1, n):
+        turn = math.pi / 2 if k % SIDE == 0 else 0.0
+        poses.append(poses[-1].compose(gtsam.Pose2(1.0, 0.0, 0.0)).compose(gtsam.Pose2(0.0, 0.0, turn)))
+    return poses
+
+
+def world(n: int, true_pairs, false_pairs, offset: gtsam.Pose2, seed: int = 0) -> Dataset:
+    """Square laps of 40 poses; true loop closures measured with noise, false ones as the true
+    relative pose composed with ``offset`` (a consistent group when they are neighbours)."""
+    rng = np.random.default_rng(seed)
+    truth = _truth(n)
+
+    def noisy(rel):
+        return rel.compose(gtsam.Pose2(*(rng.normal(0.0, 1.0, 3) * np.asarray(ODO_NOISE))))
+
+    edges = [Edge(k, k + 1, noisy(truth[k].between(truth[k + 1])), INFO.copy(), classify(k, k + 1)) for k in range(n - 1)]
+    edges += [Edge(a, b, noisy(truth[a].between(truth[b])), INFO.copy(), classify(a, b)) for a, b in true_pairs]
+    false = list(range(len(edges), len(edges) + len(false_pairs)))
+    edges += [Edge(a, b, truth[a].between(truth[b]).compose(offset), INFO.copy(), classify(a, b)) for a, b in false_pairs]
+    return Dataset("rrr_world", 2, edges, ground_truth=dict(enumerate(truth)), false_loop_closures=false)
+
+
+def run(ds: Dataset, params, update_every: int = 4):
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 2, params), BackendSettings(dim=2, update_every=update_every))
+    reports = backend.run(stream.edges)
+    return backend, stream.false_loop_closure_ordinals, reports
+
+
+def lc_factor_keys(backend: Backend):
+    """Key pairs of every loop-closure factor in iSAM2's graph (odometry: consecutive ids)."""
+    graph = backend.isam.getFactorsUnsafe()
+    out = []
+    for i in range(graph.size()):
+        if not graph.exists(i):
+            continue
+        keys = list(graph.at(i).keys())
+        if len(keys) == 2:
+            a, b = (gtsam.Symbol(k).index() for k in keys)
+            if abs(a - b) != 1:
+                out.append((a, b))
+    return out
+
+
+A = [(40 + i, i) for i in range(8)]  # second lap closes to the first
+B = [(80 + i, i) for i in range(8)]  # third lap closes to the first
+F = [(70 + i, 12 + i) for i in range(5)]  # a consistent group 1.2 m off the truth
+
+
+# ------------------------------------------------------------------------------ chi2 bounds
+@pytest.mark.parametrize("p, dof, expected", [
+    (0.95, 1, 3.841459), (0.95, 2, 5.991465), (0.95, 3, 7.814728), (0.95, 5, 11.070498),
+    (0.95, 10, 18.307038), (0.95, 100, 124.342113), (0.99, 5, 15.086272), (0.5, 1, 0.454936),
+])
+def test_chi2_quantile_matches_the_tables(p, dof, expected):
+    assert rrr.chi2_quantile(p, dof) == pytest.approx(expected, abs=2e-6)
+
+
+@pytest.mark.parametrize("p", [0.5, 0.9, 0.95, 0.999])
+def test_chi2_quantile_two_dof_closed_form(p):
+    assert rrr.chi2_quantile(p, 2) == pytest.approx(-2.0 * math.log(1.0 - p), rel=1e-9)
+
+
+@pytest.mark.parametrize("dof", [999, 1001, 5000, 40000])
+def test_chi2_quantile_large_dof_inverts_the_exact_cdf(dof):
+    # above WILSON_HILFERTY_DOF the approximation is used; the exact CDF must still give back p
+    assert rrr.chi2_cdf(rrr.chi2_quantile(0.95, dof), dof) == pytest.approx(0.95, abs=1e-4)
+    assert rrr.chi2_quantile(0.95, dof) > dof
+
+
+def test_chi2_quantile_refuses_nonsense():
+    for p, dof in [(0.0, 3), (1.0, 3), (0.95, 0)]:
+        with pytest.raises(ValueError):
+            rrr.chi2_quantile(p, dof)
+
+
+# ------------------------------------------------------------------------------ the window
+def test_window_derived_from_the_two_rates_as_rrr_documents():
+    # RRR doc: clustering threshold = 10 * odometry_rate / loop_closure_rate (5 Hz, 1 Hz -> 50)
+    assert rrr.cluster_window(5.0, 1.0) == 50
+    assert rrr.cluster_window(10.0, 2.0) == 50
+    assert rrr.cluster_window(0.0, 1.0) == 0
+    assert make_mode("rrr", 2).window == 50  # defaults: Table II's rates for the real datasets
+    assert make_mode("rrr", 2, {"rrr.odometry_rate": 0}).window == 0
+    assert make_mode("rrr", 2, {"rrr.odometry_rate": 2, "rrr.place_recognition_rate": 0.5}).window == 40
+    assert make_mode("rrr", 2, {"rrr.cluster_window": 7, "rrr.odometry_rate": 0}).window == 7  # explicit wins
+
+
+@pytest.mark.parametrize("params", [
+    {"rrr.place_recognition_rate": 0}, {"rrr.odometry_rate": -1}, {"rrr.chi2_quantile": 1.0},
+    {"rrr.cluster_window": 2.5}, {"rrr.max_solves_per_update": 0}, {"rrr.windw": 3},
+    {"rrr.joint_test": "maybe"},
+])
+def test_bad_parameters_are_refused(params):
+    with pytest.raises(ValueError):
+        make_mode("rrr", 2, params)
+
+
+def test_rate_zero_makes_every_loop_closure_its_own_cluster():
+    ds = world(90, A + B, [], gtsam.Pose2())
+    backend, _, _ = run(ds, {"rrr.odometry_rate": 0})
+    clusters = backend.mode.clusters
+    assert len(clusters) == len(A) + len(B)
+    assert all(len(c.members) == 1 for c in clusters)
+
+
+def test_clusters_by_window():
+    ds = world(90, A + B + [(60, 25)], [], gtsam.Pose2())
+    backend, _, _ = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    members = sorted(sorted(c.members) for c in mode.clusters)
+    # A (indices 0-7) and B (8-15) are each one cluster; (60, 25) is far from both in time
+    assert members == [list(range(0, 8)), [8], list(range(9, 17))] or \
+        members == [list(range(0, 8)), list(range(8, 16)), [16]]
+    by_pair = {(lc.edge.source, lc.edge.target): i for i, lc in backend.loop_closures.items()}
+    assert mode.cluster_of(by_pair[(40, 0)]) == mode.cluster_of(by_pair[(47, 7)])
+    assert mode.cluster_of(by_pair[(40, 0)]) != mode.cluster_of(by_pair[(80, 0)])
+    assert mode.cluster_of(by_pair[(60, 25)]) not in (mode.cluster_of(by_pair[(40, 0)]), mode.cluster_of(by_pair[(80, 0)]))
+
+
+# ------------------------------------------------------------------------------ the tests
+def test_grossly_false_cluster_fails_the_intra_test():
+    # identity-like measurements between places ~10 m apart: odometry cannot bend that far
+    ds = world(90, A + B, [(60 + i, 12 + i) for i in range(5)], gtsam.Pose2(-8.0, 3.0, 1.0))
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    dead = [c for c in mode.clusters if c.state is rrr.ClusterState.DEAD]
+    assert [sorted(c.members) for c in dead] == [sorted(false)]
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false)
+        assert backend.in_graph(index) == (index not in false)
+
+
+def test_false_cluster_that_passes_intra_is_rejected_by_the_inter_cluster_test():
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    by_cluster = {c.id: c for c in mode.clusters}
+    [fc] = {mode.cluster_of(i) for i in false}
+    # it survived the intra test (it is self-consistent: most of its links pass) ...
+    assert len(by_cluster[fc].good) >= len(F) - 1
+    # ... but not the joint test with the true clusters, which are accepted
+    assert by_cluster[fc].state is rrr.ClusterState.REJECTED
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), index
+        assert mode.state_of(index) is decision.state
+    assert sorted(lc_factor_keys(backend)) == sorted(A + B)
+    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+
+
+def test_the_same_cluster_is_accepted_when_nothing_contradicts_it():
+    # the control for the test above: the offset is too small to be told from the truth
+    ds = world(110, A + B, F, gtsam.Pose2(0.05, 0.02, 0.002))
+    backend, _, _ = run(ds, {"rrr.cluster_window": 3})
+    assert all(d.accepted for d in backend.decisions.values())
+    assert len(lc_factor_keys(backend)) == len(A) + len(B) + len(F)
+
+
+def test_revoked_cluster_is_removed_from_the_isam2_graph():
+    # a single false link arrives first and is accepted (nothing contradicts it yet); then a
+    # 20-link true cluster over the same stretch contradicts it: it is revoked and its factor
+    # leaves iSAM2 (factor removal), the true cluster goes in
+    false_link = [(44, 2)]
+    true = [(50 + i, 10 + i) for i in range(20)]
+    ds = world(75, true, false_link, gtsam.Pose2(0.9, 0.45, 0.0))
+    backend, false, reports = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    [bad] = false
+    assert mode.stats["revoked"] == 1
+    assert sum(r.loop_closures_removed for r in reports) == 1
+    assert backend.decisions[bad].state is State.REJECTED and not backend.in_graph(bad)
+    assert mode.clusters[mode.cluster_of(bad)].state is rrr.ClusterState.REJECTED
+    assert (44, 2) not in lc_factor_keys(backend)
+    assert sorted(lc_factor_keys(backend)) == sorted(true)
+    assert all(backend.decisions[i].accepted for i in backend.loop_closures if i != bad)
+    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+
+
+def test_the_false_link_was_in_the_graph_before_it_was_revoked():
+    false_link = [(44, 2)]
+    true = [(50 + i, 10 + i) for i in range(20)]
+    ds = world(75, true, false_link, gtsam.Pose2(0.9, 0.45, 0.0))
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 2, {"rrr.cluster_window": 3}), BackendSettings(dim=2, update_every=4))
+    seen_in_graph = False
+    for edge in stream.edges:
+        backend.submit(edge)
+        while backend.step() is not None:
+            if 0 in backend.loop_closures and backend.in_graph(0):
+                seen_in_graph = True
+                assert (44, 2) in lc_factor_keys(backend)
+                assert backend.decisions[0].state is State.ACCEPTED
+    backend.flush()
+    assert seen_in_graph
+    assert not backend.in_graph(0) and (44, 2) not in lc_factor_keys(backend)
+
+
+def test_state_and_cluster_per_loop_closure_while_streaming():
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 2, {"rrr.cluster_window": 3}), BackendSettings(dim=2, update_every=4))
+    mode = backend.mode
+    seen_pending_in_cluster = False
+    for edge in stream.edges:
+        backend.submit(edge)
+        while backend.step() is not None:
+            for index in backend.loop_closures:
+                state, cluster = mode.state_of(index), mode.cluster_of(index)
+                if cluster >= 0 and state is State.PENDING:
+                    seen_pending_in_cluster = True
+                    assert not backend.in_graph(index)
+                if state is State.ACCEPTED:
+                    assert backend.in_graph(index) and cluster >= 0
+                assert backend.decisions[index].state is state or \
+                    (state is State.ACCEPTED and backend.decisions[index].state is State.PENDING)
+    backend.flush()
+    assert seen_pending_in_cluster  # a cluster waits for its window before it is tested
+    assert all(mode.cluster_of(i) >= 0 and mode.state_of(i) is not State.PENDING for i in backend.loop_closures)
+
+
+def test_work_per_update_is_bounded():
+    # rate 0: 16 singleton clusters arrive; at most 1 intra test and 1 joint solve per update
+    ds = world(90, A + B, [], gtsam.Pose2())
+    params = {"rrr.odometry_rate": 0, "rrr.max_clusters_per_update": 1, "rrr.max_solves_per_update": 1}
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 2, params), BackendSettings(dim=2, update_every=20))
+    mode = backend.mode
+    before = dict(mode.stats)
+    for edge in stream.edges:
+        backend.submit(edge)
+        while backend.step() is not None:
+            assert mode.stats["intra_tests"] - before["intra_tests"] <= 1
+            assert mode.stats["joint_solves"] - before["joint_solves"] <= 1
+            before = dict(mode.stats)
+    assert mode.stats["intra_tests"] < len(A) + len(B)  # the backlog waited ...
+    backend.flush()  # ... and the end of the stream decides it all
+    assert mode.stats["intra_tests"] == len(A) + len(B)
+    assert all(d.accepted for d in backend.decisions.values())
+
+
+def test_rrr_in_se3():
+    # the same world in 3D (6 dof per edge, so looser bounds: the group is 1.8 m off), rejected by
+    # the inter-cluster test, the true clusters accepted
+    ds2 = world(110, A + B, F, gtsam.Pose2(1.8, 0.9, 0.09))
+    edges = []
+    for e in ds2.edges:
+        z = gtsam.Pose3(gtsam.Rot3.Rz(e.measurement.theta()), np.array([e.measurement.x(), e.measurement.y(), 0.0]))
+        info = np.diag([INFO[2, 2]] * 3 + [INFO[0, 0]] * 3)
+        edges.append(Edge(e.source, e.target, z, info, e.kind))
+    gt = {k: gtsam.Pose3(gtsam.Rot3.Rz(p.theta()), np.array([p.x(), p.y(), 0.0])) for k, p in ds2.ground_truth.items()}
+    ds = Dataset("rrr_world3", 3, edges, ground_truth=gt, false_loop_closures=ds2.false_loop_closures)
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 3, {"rrr.cluster_window": 3}), BackendSettings(dim=3, update_every=4))
+    backend.run(stream.edges)
+    false = stream.false_loop_closure_ordinals
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), index
+    [fc] = {backend.mode.cluster_of(i) for i in false}
+    assert backend.mode.clusters[fc].state is rrr.ClusterState.REJECTED
+    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+
+
+def test_components_split_at_bridges_and_never_share_a_pose():
+    spans = [(0, 5), (5, 9), (12, 20), (14, 30), (40, 45)]
+    # (0,5) and (5,9) touch at pose 5: one piece; (12,20)+(14,30) overlap; (40,45) is alone
+    assert rrr.components(spans, range(5)) == [[0, 1], [2, 3], [4]]
+    assert rrr.components(spans, [3]) == [[2, 3]]  # only the pieces holding a wanted span
+    assert rrr.components(spans, []) == []
+
+
+def test_candidates_whose_spans_touch_are_solved_together():
+    # regression: two singleton candidates tested in one joint solve whose spans share pose 47
+    # (47 -> 40 and 55 -> 47) made the joint solve insert x47 twice ("key already exists")
+    ds = world(70, [(47, 40), (55, 47), (62, 55)], [], gtsam.Pose2())
+    backend, _, _ = run(ds, {"rrr.odometry_rate": 0}, update_every=80)
+    assert backend.faults == []
+    assert all(d.accepted for d in backend.decisions.values())
+    assert backend.mode.stats["joint_solves"] >= 1
+
+
+@pytest.mark.parametrize("joint_test, accepted", [("sum", True), ("rrr", False)])
+def test_rrr_joint_test_needs_a_compatible_link_per_candidate(joint_test, accepted):
+    # one false link 0.4 m off, tested against 38 accurate accepted links: their slack lets the
+    # plain sum test pass it; RRR's candidate rule (some link within the per-link bound) does not
+    many = [(40 + i, i) for i in range(30)] + B
+    ds = world(110, many, [(95, 52)], gtsam.Pose2(0.4, 0.2, 0.0))
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3, "rrr.joint_test": joint_test})
+    [bad] = false
+    assert backend.decisions[bad].accepted is accepted
+    assert backend.in_graph(bad) is accepted
+    assert all(backend.decisions[i].accepted for i in backend.loop_closures if i != bad)
