@@ -19,10 +19,8 @@ pytest.importorskip("rclpy")
 if H.executable("backend_node") is None:
     pytest.skip("backend_node not installed (pip install -e . --no-deps)", allow_module_level=True)
 
-from msg_adapters.edges import edge_to_odometry  # noqa: E402
 from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.datasets import synthetic  # noqa: E402
-from robust_backend.datasets.outliers import inject  # noqa: E402
 from robust_backend.datasets.stream import robot_stream  # noqa: E402
 from robust_backend.edges import EdgeKind  # noqa: E402
 from robust_backend.evaluation.metrics import rmse_xy  # noqa: E402
@@ -30,14 +28,16 @@ from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.graph import BackendSettings  # noqa: E402
 from robust_backend.robust import MODES, State  # noqa: E402
 
-FAST = {"flush_timeout": 0.5, "diagnostics_period": 0.25, "publish_period": 0.5}
+FAST = H.FAST
 
 
-# name -> dataset_to_bag arguments (ring is skipped when the shared datasets are absent)
+# name -> dataset_to_bag arguments (ring and manhattan are skipped when the shared datasets are absent)
 WORLDS = {
     "ring": ["ring"],
     "synthetic_grid+100": ["synthetic_grid", "--outliers", "100", "--policy", "random", "--seed", "1"],
+    "manhattan+100": ["manhattan", "--outliers", "100", "--policy", "random", "--seed", "1"],
 }
+TIMEOUT = {"manhattan+100": 600.0}  # s for the node to finish (sc took 176 s at load 8); default 90
 
 
 @pytest.fixture(scope="module")
@@ -61,54 +61,29 @@ def _bag(bags, name):
     return bags[name]
 
 
-def _done(n_keyframes: int, n_lc: int):
-    def check(rec: H.Recording) -> bool:
-        d = rec.diagnostics or {}
-        return (bool(rec.paths) and len(rec.paths[-1][1].poses) == n_keyframes and d.get("queue_length") == "0"
-                and d.get("keyframes") == str(n_keyframes) and d.get("loop_closures") == str(n_lc))
-    return check
-
-
 def run_live(stream, mode: str, tmp_path: Path, messages=None, params: Optional[Dict[str, Any]] = None,
              timeout: float = 90.0, n_lc: Optional[int] = None, before_stop=None, bag: Optional[Path] = None):
-    """Start the node, feed it (``bag`` with play_bag, else ``messages`` or the stream published from
-    here), wait for the final path, stop it."""
-    domain = H.private_domain()
-    if bag is None:
-        messages = messages if messages is not None else H.stream_messages(stream)
-    order = H.keyframe_order(stream)
-    n_lc = n_lc if n_lc is not None else sum(1 for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE)
-    node = H.NodeProcess(domain, {"mode": mode, **FAST, **(params or {})}, tmp_path / f"node_{mode}.log")
-    ros = H.Ros(domain)
-    extra, player = None, None
-    try:
-        if bag is None:
-            ros.publishers(len(messages))
-        ros.wait_for_node()
-        start = time.monotonic()
-        if bag is None:
-            ros.publish(messages)
-        else:
-            player = H.play_bag(domain, bag, tmp_path / "play_bag.log")
-        finished = ros.wait_until(_done(len(order), n_lc), timeout)
-        elapsed = time.monotonic() - start
-        if finished:  # decisions travel on other topics than the path: give them a moment
-            ros.wait_until(lambda r: len({id(m) for _, _, m in r.decisions}) >= n_lc, 5.0)
-        if before_stop is not None:
-            extra = before_stop(ros)
-        rec = ros.snapshot()
-    finally:
-        ros.close()
-        rc = node.stop()
-        if player is not None:
-            assert player.wait(30) == 0, (tmp_path / "play_bag.log").read_text()
-    log = node.log()
-    assert finished, f"node did not finish; diagnostics {rec.diagnostics}\n{log[-3000:]}"
-    return rec, log, rc, elapsed, order, extra
+    """H.run_live, asserting that the node finished and play_bag succeeded."""
+    run = H.run_live(stream, mode, tmp_path, messages=messages, params=params, timeout=timeout, n_lc=n_lc,
+                     before_stop=before_stop, bag=bag)
+    assert run.finished, f"node did not finish; diagnostics {run.recording.diagnostics}\n{run.log[-3000:]}"
+    assert "play_bag exited" not in run.player_log, run.player_log
+    return run.recording, run.log, run.returncode, run.elapsed, run.order, run.extra
 
 
 def _offline(stream, mode: str):
     return run_stream(stream, mode, BackendSettings())
+
+
+def _as_decoded(stream, messages):
+    """``stream`` with its edges as the node decodes ``messages`` (the quaternion round trip changes
+    the last bits, which the final relinearizations at flush can carry to ~1e-5 m)."""
+    import dataclasses
+
+    from msg_adapters.edges import odometry_to_edge
+
+    edges = [odometry_to_edge(m, 2, EdgeKind.LOOP_CLOSURE if is_lc else EdgeKind.ODOMETRY) for is_lc, m in messages]
+    return dataclasses.replace(stream, edges=edges)
 
 
 @pytest.mark.parametrize("mode", sorted(MODES))
@@ -117,7 +92,8 @@ def test_live_matches_offline(bags, world_name, mode, tmp_path):
     bag, source = _bag(bags, world_name)
     stream = source.stream  # the edges exactly as the node decodes them
     offline = _offline(stream, mode)
-    rec, log, rc, elapsed, order, _ = run_live(stream, mode, tmp_path, bag=bag)
+    rec, log, rc, elapsed, order, _ = run_live(stream, mode, tmp_path, bag=bag,
+                                               timeout=TIMEOUT.get(world_name, 90.0))
     assert rc == 0, log[-2000:]
     assert "Traceback" not in log
 
@@ -189,7 +165,7 @@ def test_malformed_edges_are_refused_once_and_change_nothing(tmp_path):
     odo_msg = clean[first_lc - 1][1]
     bad = _bad_messages(types, lc_msg, odo_msg)
     messages = clean[:first_lc + 1] + [(reason != "bad_quaternion", m) for reason, m in bad] + clean[first_lc + 1:]
-    offline = _offline(stream, "gauss")
+    offline = _offline(_as_decoded(stream, clean), "gauss")
 
     def save(ros):
         return _call_trigger(ros, "/backend_node/save")

@@ -1,56 +1,170 @@
-"""`make demo`: the main job end to end on the embedded synthetic grid world.
+"""`make demo`: the whole pipeline live on the embedded synthetic grid world.
 
-Generates the world, injects false loop closures, runs every robust mode through the
-incremental back-end, prints a results table and writes a PNG of the optimized paths against
-ground truth with the accepted / rejected loop closures drawn.
+synthetic world + injected false loop closures -> rosbag2 MCAP bag (dataset_to_bag) ->
+backend_node (real rclpy, subprocess on a private ROS domain, loopback only) fed by play_bag
+--as-fast-as-possible, once per robust mode -> its path and accepted / rejected loop closures
+recorded -> a results table and a PNG of the optimized paths against ground truth with the
+accepted (green) / rejected (red) loop closures drawn. `--offline` runs the same stream through
+the same Backend in-process instead (no ROS).
 """
 from __future__ import annotations
 
 import argparse
-import os
+import json
+import math
+import shutil
 import sys
-from typing import List
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from ..datasets import synthetic
-from ..datasets.outliers import inject
-from ..datasets.stream import robot_stream
+from ..edges import EdgeKind, Pose
+from ..evaluation.metrics import precision_recall, rmse_xy
 from ..evaluation.plots import plot_paths
-from ..evaluation.run import run_stream
-from ..graph import BackendSettings
 from ..robust import MODES
-from .evaluate import _progress, print_table
+
+DEFAULT_MODES = [m for m in ("gauss", "sc", "mm", "dcs", "rrr") if m in MODES]
+Panel = Tuple[str, Dict[int, Pose], List[Tuple[int, int, bool]]]
+
+COLUMNS = [("mode", "{}"), ("poses", "{}"), ("loop_closures", "{}"), ("rmse_m", "{:.3f}"), ("precision", "{:.4f}"),
+           ("recall", "{:.4f}"), ("accepted", "{}"), ("rejected", "{}"), ("undecided", "{}"), ("updates", "{}"),
+           ("latency_p99_s", "{:.3f}"), ("time_s", "{:.1f}")]
 
 
-def main(argv: List[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="demo", description=__doc__.splitlines()[0])
-    ap.add_argument("--world", default="synthetic_grid", choices=sorted(synthetic.SYNTHETIC_NAMES))
-    ap.add_argument("--outliers", type=int, default=100)
-    ap.add_argument("--policy", default="random")
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--modes", nargs="+", default=[m for m in ("gauss", "sc", "mm", "dcs", "rrr") if m in MODES])
-    ap.add_argument("--output", default="demo_output")
-    args = ap.parse_args(argv)
-    os.makedirs(args.output, exist_ok=True)
+def format_table(rows: Sequence[Dict[str, Any]]) -> str:
+    """The results as an aligned text table (missing values as '-')."""
+    def cell(row: Dict[str, Any], name: str, fmt: str) -> str:
+        value = row.get(name)
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            return "-"
+        return fmt.format(value)
+
+    cols = [(c, f) for c, f in COLUMNS if any(r.get(c) is not None for r in rows)]
+    cells = [[cell(r, c, f) for c, f in cols] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, (c, _) in enumerate(cols)]
+    lines = ["  ".join(c.ljust(w) for (c, _), w in zip(cols, widths))]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+def make_bag(args: argparse.Namespace, out_dir: Path) -> Path:
+    """The world as a bag, written by dataset_to_bag (the same tool a user runs)."""
+    from . import dataset_to_bag
+
+    bag = out_dir / f"{args.world}_{args.policy}{args.outliers}_seed{args.seed}"
+    if bag.exists():
+        shutil.rmtree(bag)
+    code = dataset_to_bag.main([args.world, str(bag), "--outliers", str(args.outliers), "--policy", args.policy,
+                                "--seed", str(args.seed), "--quiet"])
+    if code != 0:
+        raise SystemExit(f"demo: dataset_to_bag failed with exit status {code}")
+    return bag
+
+
+def score(mode: str, poses: Dict[int, Pose], decisions: Dict[int, bool], n_lc: int, false: set,
+          ground_truth, align: bool) -> Dict[str, Any]:
+    """RMSE and the paper's precision / recall (positive = rejected) of one run's final outputs."""
+    rejected = {i for i, accepted in decisions.items() if not accepted}
+    scores = precision_recall(rejected, false)
+    return {"mode": mode, "poses": len(poses), "loop_closures": n_lc,
+            "rmse_m": rmse_xy(poses, ground_truth, align=align) if ground_truth else math.nan,
+            "precision": scores.precision, "recall": scores.recall, "accepted": len(decisions) - len(rejected),
+            "rejected": len(rejected), "undecided": n_lc - len(decisions),
+            "false_accepted": len(false - rejected), "true_rejected": len(rejected - false)}
+
+
+def run_live_modes(args: argparse.Namespace, out_dir: Path) -> Tuple[List[Dict[str, Any]], List[Panel], Any]:
+    """Every mode through backend_node, fed the bag by play_bag."""
+    from ..datasets.bag_source import read_bag
+    from . import live_run as L
+
+    if L.executable("backend_node") is None or L.executable("play_bag") is None:
+        raise SystemExit("demo: backend_node / play_bag are not installed (pip install --no-deps -e .)")
+    bag = make_bag(args, out_dir)
+    source = read_bag(bag)
+    stream = source.stream
+    closures = [(e.source, e.target) for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    false = stream.false_loop_closure_ordinals
+    keys = L.decision_keys(stream)
+    print(f"{args.world}: {len(L.keyframe_order(stream))} keyframes, {len(closures)} loop closures "
+          f"({len(false)} false, policy {args.policy}, seed {args.seed}); bag {bag}", flush=True)
+    rows, panels = [], []
+    logs = out_dir / "logs"
+    for mode in args.modes:
+        print(f"  {mode}: backend_node <- play_bag --as-fast-as-possible ...", end=" ", flush=True)
+        run = L.run_live(stream, mode, logs, bag=bag, timeout=args.timeout)
+        rec = run.recording
+        if not run.finished or not rec.paths:
+            print(f"did not finish (see {logs}/node_{mode}.log)")
+            rows.append({"mode": mode, "loop_closures": len(closures)})
+            continue
+        poses = L.path_poses(rec.paths[-1][1], run.order, source.dim)
+        decisions = L.final_decisions(rec, keys, source.dim)
+        row = score(mode, poses, decisions, len(closures), false, source.ground_truth,
+                    align=not source.ground_truth_in_graph_frame)
+        d = rec.diagnostics or {}
+        row.update(updates=int(d.get("updates", 0)), latency_p50_s=float(d.get("update_latency_p50_s", "nan")),
+                   latency_p99_s=float(d.get("update_latency_p99_s", "nan")),
+                   latency_max_s=float(d.get("update_latency_max_s", "nan")), time_s=run.elapsed)
+        rows.append(row)
+        print(f"RMSE {row['rmse_m']:.3f} m, {row['rejected']} rejected, {run.elapsed:.1f} s", flush=True)
+        drawn = [(i, j, decisions[n]) for n, (i, j) in enumerate(closures) if n in decisions]
+        panels.append((f"{mode} (live): RMSE {row['rmse_m']:.2f} m, {row['rejected']} rejected", poses, drawn))
+    return rows, panels, source.ground_truth
+
+
+def run_offline_modes(args: argparse.Namespace) -> Tuple[List[Dict[str, Any]], List[Panel], Any]:
+    """Every mode through the Backend in-process (the node's code path without ROS)."""
+    from ..datasets.outliers import inject
+    from ..datasets.stream import robot_stream
+    from ..evaluation.run import run_stream
+    from ..graph import BackendSettings
+    from ..robust import State
 
     world = inject(synthetic.generate(args.world, seed=0), args.outliers, policy=args.policy, seed=args.seed)
     stream = robot_stream(world)
     print(f"{args.world}: {world.num_poses} poses, {len(world.loop_closures)} loop closures "
-          f"({args.outliers} false, policy {args.policy}, seed {args.seed})")
-    results, panels = [], []
+          f"({args.outliers} false, policy {args.policy}, seed {args.seed}); offline", flush=True)
+    false = stream.false_loop_closure_ordinals
+    rows, panels = [], []
     for mode in args.modes:
-        out = run_stream(stream, mode, BackendSettings(dim=world.dim), ground_truth=world.ground_truth,
-                         label={"dataset": args.world, "outliers": args.outliers, "policy": args.policy, "seed": args.seed},
-                         progress=_progress(mode, quiet=False))
-        results.append(out.result.to_dict())
-        closures = [(lc.edge.source, lc.edge.target, out.backend.decisions[i].accepted)
-                    for i, lc in out.backend.loop_closures.items()]
-        panels.append((f"{mode}: RMSE {out.result.rmse_m:.2f} m", out.poses, closures))
-    print()
-    print_table(results)
-    png = plot_paths(panels, world.ground_truth, os.path.join(args.output, "demo_paths.png"),
-                     title=f"{args.world} + {args.outliers} {args.policy} outliers")
-    print(f"\nplot: {png}")
-    return 0
+        out = run_stream(stream, mode, BackendSettings(dim=world.dim))
+        decisions = {i: d.state is State.ACCEPTED for i, d in out.backend.decisions.items()}
+        row = score(mode, out.poses, decisions, len(out.backend.loop_closures), false, world.ground_truth, False)
+        row.update(updates=out.result.updates, latency_max_s=out.result.max_update_s, time_s=out.result.time_s)
+        rows.append(row)
+        drawn = [(lc.edge.source, lc.edge.target, decisions[i]) for i, lc in out.backend.loop_closures.items()
+                 if i in decisions]
+        panels.append((f"{mode}: RMSE {row['rmse_m']:.2f} m, {row['rejected']} rejected", out.poses, drawn))
+        print(f"  {mode}: RMSE {row['rmse_m']:.3f} m, {out.result.time_s:.1f} s", flush=True)
+    return rows, panels, world.ground_truth
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--world", default="synthetic_grid", choices=sorted(synthetic.SYNTHETIC_NAMES))
+    ap.add_argument("--outliers", type=int, default=100)
+    ap.add_argument("--policy", default="random")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--modes", nargs="+", default=DEFAULT_MODES, choices=sorted(MODES))
+    ap.add_argument("--output", default="demo_output")
+    ap.add_argument("--timeout", type=float, default=120.0, help="s to wait for the node to finish, per mode")
+    ap.add_argument("--offline", action="store_true", help="in-process Backend instead of the live node")
+    args = ap.parse_args(argv)
+    out_dir = Path(args.output).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    rows, panels, ground_truth = run_offline_modes(args) if args.offline else run_live_modes(args, out_dir)
+    how = "offline" if args.offline else "live"
+    print(f"\n{args.world} + {args.outliers} {args.policy} outliers (seed {args.seed}), {how}; "
+          "precision/recall: positive = rejected, from the accepted/rejected decisions")
+    print(format_table(rows))
+    (out_dir / f"demo_results_{how}.json").write_text(json.dumps(rows, indent=1) + "\n")
+    png = plot_paths(panels, ground_truth, str(out_dir / "demo_paths.png"),
+                     title=f"{args.world} + {args.outliers} {args.policy} outliers ({how})") if panels else None
+    print(f"\nresults: {out_dir / f'demo_results_{how}.json'}" + (f"\nplot: {png}" if png else ""))
+    failed = [r["mode"] for r in rows if "rmse_m" not in r]
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

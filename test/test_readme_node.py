@@ -1,0 +1,37 @@
+"""The README's node section stays true: a row per parameter spec, with its default and range
+(regenerate the table with `python -m robust_backend.parameters --readme README.md`)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from robust_backend import parameters as P
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+FIX = "regenerate it: python -m robust_backend.parameters --readme README.md"
+
+
+def _rows() -> dict:
+    text = README.read_text()
+    assert P.README_BEGIN in text and P.README_END in text, "README lost its parameter table markers"
+    block = text.split(P.README_BEGIN)[1].split(P.README_END)[0]
+    return {line.split("|")[1].strip().strip("`"): line for line in block.splitlines() if line.startswith("| `")}
+
+
+def test_every_parameter_has_a_row_with_its_default_and_range():
+    rows = _rows()
+    table = {line.split("|")[1].strip().strip("`"): line for line in P.markdown_table(P.node_parameters()).splitlines()
+             if line.startswith("| `")}
+    for name, expected in table.items():
+        assert name in rows, f"parameter {name} is missing from the README; {FIX}"
+        got, want = rows[name].split(" | "), expected.split(" | ")
+        assert got[:4] == want[:4], f"README row of {name} is stale (default/range/runtime): {rows[name]!r}; {FIX}"
+    assert set(rows) <= set(table), f"README documents parameters that do not exist: {set(rows) - set(table)}; {FIX}"
+
+
+def test_readme_documents_topics_services_and_how_to_run():
+    text = README.read_text()
+    for needle in ("`odometry_edges`", "`loop_closures`", "`path`", "`loop_closures/accepted`",
+                   "`loop_closures/rejected`", "`loop_closures/markers`", "`diagnostics`", "`~/save`", "`~/reset`",
+                   "ros2 run robust_backend backend_node --ros-args --params-file config/backend.yaml",
+                   ".venv/bin/backend_node --ros-args", "make demo"):
+        assert needle in text, needle
