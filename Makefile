@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test demo bags results benchmarks clean
+.PHONY: venv test demo bags results results-resume benchmarks clean
 
 $(STAMP): requirements.txt setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,8 +24,16 @@ demo: venv
 bags: venv
 	$(PY) -m robust_backend.tools.make_bags bags
 
+# The committed snapshot: the `quick` protocol from scratch (old results of other code removed),
+# then its tables and plots. `make results-resume` continues an interrupted run instead.
+# RESULTS_ARGS: e.g. --workers 4, or --scheduler tcp://HOST:8786 for a Dask cluster.
+RESULTS := benchmarks/results
 results: venv
-	$(PY) -m robust_backend.tools.evaluate --protocol quick --results benchmarks/results/quick.jsonl --report benchmarks/results
+	rm -rf $(RESULTS)/quick.jsonl $(RESULTS)/quick.poses $(RESULTS)/*.png
+	$(MAKE) results-resume
+
+results-resume: venv
+	$(PY) -m robust_backend.tools.evaluate --protocol quick --results $(RESULTS)/quick.jsonl --report $(RESULTS) $(RESULTS_ARGS)
 
 clean:
 	rm -rf $(VENV) build install log demo_output .pytest_cache

@@ -21,7 +21,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from . import paper_numbers as paper
-from .sweep import PAPER_PARAMS, load_poses, poses_dir_for, read_results
+from .sweep import OUTLIER_POLICIES, PAPER_PARAMS, load_poses, poses_dir_for, read_results
 
 MODE_COLORS = {"sc": "tab:red", "mm": "tab:blue", "rrr": "tab:green", "gauss": "0.25", "dcs": "tab:orange"}
 MODE_ORDER = ("gauss", "sc", "mm", "dcs", "rrr")
@@ -40,6 +40,11 @@ def mode_label(record: Mapping[str, Any]) -> str:
 def _mode_sort(label: str) -> Tuple[int, str]:
     base = label.split(" ", 1)[0]
     return (MODE_ORDER.index(base) if base in MODE_ORDER else len(MODE_ORDER), label)
+
+
+def _policy_sort(policy: str) -> Tuple[int, str]:
+    """The paper's order: random, local, group, local group."""
+    return (OUTLIER_POLICIES.index(policy) if policy in OUTLIER_POLICIES else len(OUTLIER_POLICIES), policy)
 
 
 def _group_sort(group: str) -> Tuple[int, str]:
@@ -69,6 +74,13 @@ class Cell:
     precision: float = math.nan
     recall: float = math.nan
     pr_trials: int = 0
+    failed: int = 0  # trials that raised (``error`` in the record); in ``trials``, not in the RMSE
+    accepted: float = math.nan  # mean accepted loop closures (of ``closures``), trials as they are
+    closures: float = math.nan
+
+    @property
+    def trials_text(self) -> str:
+        return f"{self.trials} ({self.failed} failed)" if self.failed else str(self.trials)
 
 
 def _finite(values: Iterable[float]) -> List[float]:
@@ -83,13 +95,18 @@ def cells(records: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, Cell]]:
     out: Dict[str, Dict[str, Cell]] = defaultdict(dict)
     for (group, mode), rows in by.items():
         rmse = _finite(v for r, w in rows for v in [r["rmse_m"]] * w)
-        times = [r["time_s"] for r, w in rows for _ in range(w)]
-        noisy = [r for r, _ in rows if r["outliers"] > 0]
+        times = [r["time_s"] for r, w in rows if not r.get("error") for _ in range(w)]
+        noisy = [r for r, _ in rows if r["outliers"] > 0 and not r.get("error")]
         c = Cell(sum(w for _, w in rows), *(_stats(rmse)), float(np.mean(times)) if times else math.nan)
+        c.failed = sum(w for r, w in rows if r.get("error"))
         if noisy:
             c.precision = 100.0 * float(np.mean([r["precision"] for r in noisy]))
             c.recall = 100.0 * float(np.mean([r["recall"] for r in noisy]))
             c.pr_trials = len(noisy)
+        plain = [r for r, _ in rows if r["outliers"] == 0 and not r.get("error")]
+        if plain:
+            c.accepted = float(np.mean([r["accepted"] for r in plain]))
+            c.closures = float(np.mean([r["loop_closures"] for r in plain]))
         out[group][mode] = c
     return out
 
@@ -107,6 +124,11 @@ def _f(x: Optional[float], digits: int = 2) -> str:
     if abs(x) < 0.1 and x != 0:
         return f"{x:.3f}"
     return f"{x:.{digits}f}"
+
+
+def _p(x: Optional[float]) -> str:
+    """A published number as the paper prints it (transcribed with its precision)."""
+    return "–" if x is None else f"{x:g}"
 
 
 def _best(row: Mapping[str, Cell]) -> Optional[str]:
@@ -140,14 +162,14 @@ def table_iii(stats: Mapping[str, Mapping[str, Cell]]) -> str:
             name = mode
             if mode == best:
                 mean, name = f"**{mean}**", f"**{mode}** ★"
-            pmean = _f(p[1]) if p else ""
+            pmean = _p(p[1]) if p else ""
             if p and mode == pub_best:
                 pmean = f"**{pmean}** ☆"
             lines.append("| " + " | ".join([
-                group, name, str(c.trials) if c else "0",
+                group, name, c.trials_text if c else "0",
                 _f(c.median) if several else "–", mean, _f(c.max) if several else "–",
                 _f(c.time) if c else "–",
-                _f(p[0]) if p else "", pmean, _f(p[2]) if p else "", _f(p[3], 1) if p else "",
+                _p(p[0]) if p else "", pmean, _p(p[2]) if p else "", _p(p[3]) if p else "",
             ]) + " |")
     lines.append("")
     return "\n".join(lines)
@@ -176,8 +198,36 @@ def table_iv(stats: Mapping[str, Mapping[str, Cell]]) -> str:
             lines.append("| " + " | ".join([
                 group, mode, str(c.pr_trials) if c else "0",
                 _f(c.precision) if c and c.pr_trials else "–", _f(c.recall) if c and c.pr_trials else "–",
-                _f(p[0]) if p else "", _f(p[1]) if p else "",
+                _p(p[0]) if p else "", _p(p[1]) if p else "",
             ]) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def table_accepted(stats: Mapping[str, Mapping[str, Cell]]) -> str:
+    """Loop closures accepted on the trials without injected outliers (the paper's Sec. IV-E
+    counts: MM rejected all 26 of Ring and all 901 of RingCity, RRR 154 of RingCity's)."""
+    rows = [(g, m, c) for g in sorted(stats, key=_group_sort) for m, c in sorted(stats[g].items(),
+            key=lambda kv: _mode_sort(kv[0])) if not math.isnan(c.accepted)]
+    if not rows:
+        return ""
+    lines = ["## Loop closures accepted, trials without injected outliers (mean over the row's sets)", "",
+             "| dataset | mode | accepted | of |", "|---|---|---:|---:|"]
+    for g, m, c in rows:
+        lines.append(f"| {g} | {m} | {c.accepted:.1f} | {c.closures:.1f} |".replace(".0 |", " |"))
+    lines.append("")
+    return "\n".join(lines)
+
+
+def failures(records: Sequence[Mapping[str, Any]]) -> str:
+    bad = [r for r in records if r.get("error")]
+    if not bad:
+        return ""
+    lines = ["## Failed trials (no estimate; left out of the RMSE columns)", "",
+             "| dataset | mode | policy | outliers | seed | error |", "|---|---|---|---:|---:|---|"]
+    for r in sorted(bad, key=lambda r: (r["dataset"], r["mode"], r["policy"], r["outliers"], r["seed"])):
+        lines.append(f"| {r['dataset']} | {mode_label(r)} | {r['policy']} | {r['outliers']} | {r['seed']} | "
+                     f"{r['error'].replace('|', '/')} |")
     lines.append("")
     return "\n".join(lines)
 
@@ -210,7 +260,7 @@ def table_by_outliers(med: Mapping[str, Mapping[str, Mapping[str, Mapping[int, f
         counts = sorted({n for pol in med[g].values() for m in pol.values() for n in m})
         lines += [f"### {g}", "", "| policy | mode | " + " | ".join(str(n) for n in counts) + " |",
                   "|---|---|" + "---:|" * len(counts)]
-        for pol in sorted(med[g]):
+        for pol in sorted(med[g], key=_policy_sort):
             for mode in sorted(med[g][pol], key=_mode_sort):
                 m = med[g][pol][mode]
                 lines.append(f"| {pol} | {mode} | " + " | ".join(_f(m.get(n)) for n in counts) + " |")
@@ -252,17 +302,16 @@ def plot_boxplots(records: Sequence[Mapping[str, Any]], out_dir: Path) -> List[P
         data = [modes[m] for m in labels]
         fig, ax = plt.subplots(figsize=(1.3 * len(labels) + 2.5, 4.2))
         box = ax.boxplot(data, patch_artist=True, showfliers=True)
-        ax.set_xticks(range(1, len(labels) + 1), labels)
+        ax.set_xticks(range(1, len(labels) + 1), [f"{m}\n(n={len(d)})" for m, d in zip(labels, data)])
         for patch, m in zip(box["boxes"], labels):
             patch.set_facecolor(_color(m, labels.index(m)))
             patch.set_alpha(0.5)
         lo = min(min(d) for d in data)
         hi = max(max(d) for d in data)
-        if lo > 0 and hi / lo > 50:
+        if lo > 0 and hi / lo > 10:
             ax.set_yscale("log")
         ax.set_ylabel("RMSE [m]")
-        n = sum(len(d) for d in data) // max(len(data), 1)
-        ax.set_title(f"{group}: RMSE over {n} trials per mode")
+        ax.set_title(f"{group}: RMSE per trial (n = trials, a 0-outlier trial counted per pairing)")
         ax.grid(True, axis="y", lw=0.3)
         fig.tight_layout()
         path = out_dir / f"rmse_boxplot_{_slug(group)}.png"
@@ -278,7 +327,7 @@ def plot_median_vs_outliers(med: Mapping[str, Mapping[str, Mapping[str, Mapping[
     plt = _pyplot()
     written = []
     for group in sorted(med, key=_group_sort):
-        pols = sorted(med[group])
+        pols = sorted(med[group], key=_policy_sort)
         fig, axes = plt.subplots(1, len(pols), figsize=(3.6 * len(pols), 3.6), squeeze=False, sharey=True)
         for ax, pol in zip(axes.flat, pols):
             for k, mode in enumerate(sorted(med[group][pol], key=_mode_sort)):
@@ -355,6 +404,7 @@ def report(results_jsonl: os.PathLike | str, out_dir: os.PathLike | str,
     stats = cells(records)
     med = medians_by_outliers(records)
     t3, t4, tb = table_iii(stats), table_iv(stats), table_by_outliers(med)
+    ta, tf = table_accepted(stats), failures(records)
     (out / "table_iii.md").write_text(t3)
     (out / "table_iv.md").write_text(t4)
     plots = plot_boxplots(records, out) + plot_median_vs_outliers(med, out)
@@ -363,5 +413,6 @@ def report(results_jsonl: os.PathLike | str, out_dir: os.PathLike | str,
     head = [f"# Evaluation report: `{Path(results_jsonl).name}`", "",
             f"{len(records)} trials, {total:.0f} s of trial time in all.", ""]
     images = ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
-    (out / "report.md").write_text("\n".join(head) + "\n" + t3 + "\n" + t4 + "\n" + tb + "\n" + "\n".join(images))
+    body = "\n".join(t for t in (t3, t4, ta, tb, tf) if t)
+    (out / "report.md").write_text("\n".join(head) + "\n" + body + "\n" + "\n".join(images))
     return [out / "report.md", out / "table_iii.md", out / "table_iv.md"] + plots

@@ -5,7 +5,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, Mapping, Optional
 
-from ..edges import Pose
+from ..edges import EdgeKind, Pose
 from ..graph import Backend, BackendSettings
 from ..robust import State, make_mode
 from ..datasets.stream import Stream
@@ -62,11 +62,17 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
     start = time.perf_counter()
     reports = []
     total = len(stream.edges)
+    index_of: Dict[int, int] = {}  # stream loop-closure ordinal -> the backend's loop-closure index
+    ordinal = 0
     for n, edge in enumerate(stream.edges):
         try:
-            backend.submit(edge)
+            index = backend.submit(edge)
         except Exception:  # counted by the backend; a bad edge in a dataset must not stop a trial
-            pass
+            index = None
+        if edge.kind is EdgeKind.LOOP_CLOSURE:
+            if index is not None:
+                index_of[ordinal] = index
+            ordinal += 1
         while (report := backend.step()) is not None:
             reports.append(report)
             if progress:
@@ -78,11 +84,18 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
 
     poses = backend.poses()
     false = stream.false_loop_closure_ordinals
-    decisions = backend.decisions
-    rejected = {i for i, d in decisions.items() if d.state is not State.ACCEPTED}
-    accepted = set(decisions) - rejected
+    # scored per stream loop closure: one the backend refused (e.g. a duplicate) counts as rejected
+    weights = {k: 0.0 for k in range(ordinal)}
+    accepted = set()
+    for k, index in index_of.items():
+        decision = backend.decisions[index]
+        weights[k] = decision.weight
+        if decision.state is State.ACCEPTED:
+            accepted.add(k)
+    rejected = set(weights) - accepted
+    decisions = weights
     if mode in CONTINUOUS_WEIGHT_MODES:
-        scores = max_f_scores({i: d.weight for i, d in decisions.items()}, false)
+        scores = max_f_scores(weights, false)
     else:
         scores = precision_recall(rejected, false)
     rmse = rmse_xy(poses, ground_truth, align=align) if ground_truth else float("nan")

@@ -2,9 +2,13 @@
 
 A trial is named by a :class:`TrialKey`; its record (one JSONL line) is ``TrialResult.to_dict()``
 plus the key. Records are appended, flushed and fsynced as each trial ends, so a killed sweep
-resumes by skipping the keys already in the file (a half-written last line is dropped). Trials
-are deterministic (seeded outliers, a fixed iSAM2 grouping), so a resumed file holds the same
-results as an uninterrupted one, timing fields aside (:data:`TIMING_FIELDS`).
+resumes by skipping the keys already in the file (a half-written last line is dropped). When
+the sweep ends, :func:`finalize` rewrites the file sorted by key, so its content does not depend
+on the order the workers finished in or on where a sweep was interrupted. Trials are
+deterministic (seeded outliers, a fixed iSAM2 grouping, one thread per trial), so a resumed file
+equals an uninterrupted one field for field except the wall-clock fields :data:`TIMING_FIELDS`,
+which stay in the record (Table III reports time) and are left out of :func:`comparable` /
+:func:`diff_results` (``evaluate compare A.jsonl B.jsonl``).
 
 Protocols (:data:`PROTOCOLS`):
 
@@ -114,6 +118,9 @@ class Part:
     outliers: Tuple[int, ...] = (0,)
     policies: Tuple[str, ...] = OUTLIER_POLICIES
     seeds: Tuple[int, ...] = (0,)
+    #: (mode, largest outlier count) pairs: a mode too slow for the larger counts stops there
+    #: (lifted by an explicit ``--outliers-counts``)
+    caps: Tuple[Tuple[str, int], ...] = ()
 
     @property
     def injects(self) -> bool:
@@ -128,9 +135,9 @@ class Protocol:
 
 
 #: Table II: RRR's odometry rate is 0 on the synthetic Manhattan, Ring and RingCity (5 elsewhere,
-#: which is the mode's default).
+#: which is the mode's default); our synthetic stand-ins for them likewise.
 PAPER_PARAMS: Dict[Tuple[str, str], Dict[str, Any]] = {
-    (d, "rrr"): {"rrr.odometry_rate": 0.0} for d in ("manhattan", "ring", "ringcity")}
+    (d, "rrr"): {"rrr.odometry_rate": 0.0} for d in ("manhattan", "ring", "ringcity", "synthetic_grid", "synthetic_ring")}
 #: Sec. IV-D: RRR on City10000 was run once per (policy, outliers) pairing.
 PAPER_SINGLE_SEED: Tuple[Tuple[str, str], ...] = (("city10000", "rrr"),)
 
@@ -140,14 +147,57 @@ PAPER = Protocol("paper", (
 ), "Sünderhauf & Protzel, Sec. III: 720 trials per synthetic set and mode, real sets as they are")
 
 #: Measured on the 2-core development machine (see benchmarks/results/README.md for the log).
+#: About 60 CPU-minutes over all five modes (25-30 min of wall time on 2 idle cores; the log of
+#: measured trial times is in benchmarks/results/README.md): Manhattan with 100 and 1000
+#: outliers of each policy (seed 1; RRR only with 100: one of its Manhattan trials with 1000
+#: takes over 10 min here), Ring, RingCity, Bovisa-04, Bovisa-06 and 3 of the 41 Bicocca
+#: variants (the fewest, the middle and the most loop closures). No City10000 (its 10000 poses
+#: make a trial several minutes).
 QUICK = Protocol("quick", (
-    Part(("manhattan",), (100, 1000), OUTLIER_POLICIES, (1,)),
-    Part(("ring", "ringcity", "bovisa04", "bovisa06", "bicocca/0.000", "bicocca/0.250", "bicocca/0.500",
-          "bicocca/0.750", "bicocca/1.000")),
-), "Manhattan x 4 policies x {100, 1000} x seed 1; Ring, RingCity, Bovisa-04/06, 5 Bicocca variants; "
-   "no City10000")
+    Part(("manhattan",), (100, 1000), OUTLIER_POLICIES, (1,), caps=(("rrr", 100),)),
+    Part(("ring", "ringcity", "bovisa04", "bovisa06", "bicocca/0.000", "bicocca/0.500", "bicocca/1.000")),
+), "Manhattan x 4 policies x {100, 1000 (not RRR)} x seed 1; Ring, RingCity, Bovisa-04/06, "
+   "3 Bicocca variants; no City10000")
 
 PROTOCOLS: Dict[str, Protocol] = {p.name: p for p in (PAPER, QUICK)}
+
+#: What a protocol runs instead of a benchmark set whose files are absent (a fresh machine):
+#: the project's own worlds with the same outlier axes; other absent sets are left out.
+SYNTHETIC_STAND_INS: Dict[str, str] = {"manhattan": "synthetic_grid", "city10000": "synthetic_grid",
+                                       "ring": "synthetic_ring", "ringcity": "synthetic_ring"}
+
+
+def present(dataset: str, data_dir: Optional[str] = None) -> bool:
+    """Whether ``dataset`` can be loaded here (synthetic worlds always can)."""
+    from ..datasets import synthetic
+    from ..datasets.catalogue import DatasetNotFound, UnknownDataset, canonical_name, entry, _missing, resolve_data_dir
+
+    if dataset in synthetic.SYNTHETIC_NAMES or os.path.isfile(dataset):
+        return True
+    try:
+        return not _missing(resolve_data_dir(data_dir), entry(canonical_name(dataset)))
+    except (DatasetNotFound, UnknownDataset):
+        return False
+
+
+def with_stand_ins(protocol: Protocol, data_dir: Optional[str] = None,
+                   warn: Optional[Callable[[str], None]] = None) -> Protocol:
+    """``protocol`` with absent benchmark sets replaced by :data:`SYNTHETIC_STAND_INS` (or dropped)."""
+    parts = []
+    for part in protocol.parts:
+        names: List[str] = []
+        for d in part.datasets:
+            if present(d, data_dir):
+                names.append(d)
+                continue
+            alt = SYNTHETIC_STAND_INS.get(d)
+            if warn:
+                warn(f"sweep: dataset {d!r} not found; " + (f"running {alt!r} instead" if alt else "left out"))
+            if alt and alt not in names:
+                names.append(alt)
+        if names:
+            parts.append(dataclasses.replace(part, datasets=tuple(names)))
+    return dataclasses.replace(protocol, parts=tuple(parts))
 
 
 @dataclass(frozen=True)
@@ -183,8 +233,12 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
            policies: Optional[Sequence[str]] = None, outliers: Optional[Sequence[int]] = None,
            seeds: Optional[Sequence[int]] = None, params: Optional[Mapping[str, Any]] = None,
            settings: Optional[Mapping[str, Any]] = None, group_size: int = GROUP_SIZE, perfect: bool = True,
-           data_dir: Optional[str] = None, keep_poses: bool = True) -> List[TrialSpec]:
+           data_dir: Optional[str] = None, keep_poses: bool = True, stand_ins: bool = True,
+           warn: Optional[Callable[[str], None]] = None) -> List[TrialSpec]:
     """Every trial of ``protocol`` after the selection flags, each key once, in a stable order.
+
+    ``stand_ins``: benchmark sets absent from the data directory are replaced by the synthetic
+    worlds of :data:`SYNTHETIC_STAND_INS` (or left out), with a message to ``warn``.
 
     ``policies`` / ``outliers`` / ``seeds`` replace the axes of the parts that inject outliers and
     of datasets added by ``datasets``; real sets in a protocol stay as they are. ``params``
@@ -197,6 +251,8 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
     for m in modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; known: {', '.join(MODES)}")
+    if stand_ins:
+        protocol = with_stand_ins(protocol, data_dir, warn)
     covered = {d for p in protocol.parts for d in p.datasets}
     out: Dict[str, TrialSpec] = {}
     first_seed: Dict[Tuple, int] = {}
@@ -208,8 +264,12 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
         for dataset in part.datasets:
             for mode in modes:
                 p = {**PAPER_PARAMS.get((dataset, mode), {}), **(params or {})}
-                mode_seeds = sds[:1] if (dataset, mode) in PAPER_SINGLE_SEED and protocol is PAPER else sds
+                _check_params(mode, p)
+                mode_seeds = sds[:1] if (dataset, mode) in PAPER_SINGLE_SEED and protocol.name == "paper" else sds
+                cap = dict(part.caps).get(mode) if not (own and outliers is not None) else None
                 for n in cnt:
+                    if cap is not None and n > cap:
+                        continue
                     for policy in (pol if n > 0 else ("",)):
                         for seed in mode_seeds:
                             key = make_key(dataset, mode, policy, n, seed, group_size, perfect, p, settings)
@@ -219,6 +279,48 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
                             first_seed.setdefault(key.group, key.seed)
                             out[key.id] = TrialSpec(key, data_dir, keep)
     return list(out.values())
+
+
+@lru_cache(maxsize=None)
+def _checked(mode: str, params: Items) -> None:
+    from ..robust import make_mode
+
+    make_mode(mode, 2, dict(params))  # ValueError on an unknown or invalid parameter
+
+
+def _check_params(mode: str, params: Mapping[str, Any]) -> None:
+    """Refuse a bad ``--param`` before the sweep starts, not as a failed record per trial."""
+    _checked(mode, _items(params))
+
+
+#: Rough seconds of a gauss trial without outliers, and how much a mode and outliers add (from
+#: the measurements in benchmarks/results/README.md). Only the order trials start in uses it:
+#: the longest first, so that no long trial starts last and leaves a worker idle.
+_BASE_SECONDS = {"manhattan": 8.0, "city10000": 60.0, "ring": 0.2, "ringcity": 3.0, "bovisa04": 50.0,
+                 "bovisa06": 50.0, "synthetic_grid": 3.0, "synthetic_ring": 0.5}
+_MODE_FACTOR = {"gauss": 1.0, "sc": 2.0, "mm": 0.8, "dcs": 1.0, "rrr": 1.0}
+_SLOW = {("manhattan", "rrr"): 12.0, ("city10000", "rrr"): 12.0, ("ringcity", "rrr"): 20.0}
+
+
+def estimated_seconds(key: TrialKey) -> float:
+    base = _BASE_SECONDS.get(key.dataset, 8.0 if key.dataset.startswith("bicocca/") else 10.0)
+    factor = _SLOW.get((key.dataset, key.mode), _MODE_FACTOR.get(key.mode, 2.0))
+    return base * factor * (1.0 + key.outliers / 250.0)
+
+
+def longest_first(specs: Sequence[TrialSpec]) -> List[TrialSpec]:
+    """The order trials start in: round by round, one trial of every (dataset, mode) cell per
+    round, the longest first within a round. So an interrupted sweep has every cell of the
+    tables that it can (a round costs about one trial per cell), and no long trial of a round
+    starts last."""
+    cost = {id(s): estimated_seconds(s.key) for s in specs}
+    rounds: Dict[int, int] = {}
+    seen: Dict[Tuple[str, str, Items], int] = {}
+    for s in sorted(specs, key=lambda s: -cost[id(s)]):
+        cell = (s.key.dataset, s.key.mode, s.key.params)
+        rounds[id(s)] = seen.get(cell, 0)
+        seen[cell] = rounds[id(s)] + 1
+    return sorted(specs, key=lambda s: (rounds[id(s)], -cost[id(s)]))  # stable: ties keep their order
 
 
 # ---------------------------------------------------------------------------------- a trial
@@ -250,13 +352,35 @@ def run_trial(spec: TrialSpec) -> Dict[str, Any]:
     trial = dataset_input(dataset, k.outliers, k.policy or "random", k.seed, k.group_size)
     settings = settings_for(k, trial.dim)
     label = {"dataset": k.dataset, **trial.label}
-    out = run_stream(trial.stream, k.mode, settings, dict(k.params), trial.ground_truth, align=trial.align,
-                     label=label)
+    try:
+        out = run_stream(trial.stream, k.mode, settings, dict(k.params), trial.ground_truth, align=trial.align,
+                         label=label)
+    except Exception as err:  # the trial's own outcome (e.g. an indeterminate system): recorded, not retried
+        return failed_record(k, trial, err)
     record = out.result.to_dict()
     record.update(dataset=k.dataset, policy=k.policy, seed=k.seed, group_size=k.group_size, perfect=k.perfect,
                   settings=dict(k.settings), key=k.id)
     if spec.keep_poses:
         record["_poses"] = trajectory_arrays(out.poses, trial.ground_truth, trial.align)
+    return record
+
+
+def failed_record(key: TrialKey, trial, err: BaseException) -> Dict[str, Any]:
+    """The record of a trial that raised: RMSE and scores NaN, ``error`` = the exception's first line.
+
+    Such a trial is deterministic like any other, so it is written and not run again on resume
+    (a worker that dies, by contrast, writes nothing and the trial runs again)."""
+    from .run import TrialResult
+
+    nan = float("nan")
+    result = TrialResult(dataset=key.dataset, mode=key.mode, outliers=key.outliers, policy=key.policy,
+                         seed=key.seed, poses=0, loop_closures=0, rmse_m=nan, precision=nan, recall=nan,
+                         accepted=0, rejected=0, time_s=0.0, dim=trial.dim, group_size=key.group_size,
+                         params=dict(key.params))
+    record = result.to_dict()
+    text = (str(err).strip().splitlines() or [""])[0]
+    record.update(perfect=key.perfect, settings=dict(key.settings), key=key.id,
+                  error=f"{type(err).__name__}: {text}"[:300])
     return record
 
 
@@ -329,7 +453,7 @@ class ResultsFile:
         poses = record.pop("_poses", None)
         if poses is not None and self.poses_dir is not None:
             save_poses(self.poses_dir, record, poses)  # before the line: a listed trial has its poses
-        self._fh.write(json.dumps(record, sort_keys=True) + "\n")
+        self._fh.write(canonical_line(record) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self.done.add(record["key"])
@@ -373,23 +497,66 @@ def comparable(record: Mapping[str, Any]) -> str:
     return json.dumps({k: v for k, v in record.items() if k not in TIMING_FIELDS}, sort_keys=True)
 
 
+def canonical_line(record: Mapping[str, Any]) -> str:
+    return json.dumps(record, sort_keys=True)
+
+
+def finalize(path: os.PathLike | str) -> int:
+    """Rewrite ``path`` in its deterministic form: one line per key (the last record of a key
+    wins), sorted by key, keys of each record sorted. Trials finish in whatever order the
+    workers make, and a resumed sweep appends in yet another order; after this the file
+    depends only on the set of trials (and, in :data:`TIMING_FIELDS`, on the wall clock).
+    Atomic (temporary file + rename), so a kill during it leaves the old or the new file."""
+    p = Path(path)
+    records = sorted(read_results(p), key=key_of)
+    tmp = p.with_name(f".{p.name}.tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        for r in records:
+            fh.write(canonical_line(r) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, p)
+    return len(records)
+
+
+def diff_results(a: os.PathLike | str, b: os.PathLike | str) -> List[str]:
+    """Differences between two results files, timing fields aside (empty: the same results)."""
+    ra = {key_of(r): r for r in read_results(a)}
+    rb = {key_of(r): r for r in read_results(b)}
+    out = [f"only in {a}: {k}" for k in sorted(set(ra) - set(rb))]
+    out += [f"only in {b}: {k}" for k in sorted(set(rb) - set(ra))]
+    for k in sorted(set(ra) & set(rb)):
+        if comparable(ra[k]) != comparable(rb[k]):
+            fields = sorted(f for f in set(ra[k]) | set(rb[k]) if f not in TIMING_FIELDS
+                            and json.dumps(ra[k].get(f), sort_keys=True) != json.dumps(rb[k].get(f), sort_keys=True))
+            out.append(f"differs: {k}: {', '.join(fields)}")
+    return out
+
+
 # ------------------------------------------------------------------------------- progress
 
 
 class Progress:
-    """Trials done / total and the time left, on stderr (a line per trial off a terminal)."""
+    """Trials done / total and the time left, on stderr (a line per trial off a terminal).
 
-    def __init__(self, total: int, done: int, quiet: bool = False, stream=None) -> None:
+    The time left is the elapsed time scaled by the estimated cost (:func:`estimated_seconds`)
+    still to run over the cost run so far, when ``cost`` is given: trials start longest first,
+    so a per-trial average would overstate it."""
+
+    def __init__(self, total: int, done: int, quiet: bool = False, stream=None, cost: float = 0.0) -> None:
         self.total, self.done, self.start_done = total, done, done
         self.quiet, self.stream = quiet, stream or sys.stderr
         self.tty = self.stream.isatty()
         self.t0 = time.monotonic()
         self.failed = 0
+        self.cost_left, self.cost_done = cost, 0.0
         self._show("")
 
-    def step(self, label: str, ok: bool = True) -> None:
+    def step(self, label: str, ok: bool = True, cost: float = 0.0) -> None:
         self.done += ok
         self.failed += not ok
+        self.cost_done += cost
+        self.cost_left = max(0.0, self.cost_left - cost)
         self._show(label)
 
     def eta(self) -> Optional[float]:
@@ -397,7 +564,10 @@ class Progress:
         left = self.total - self.done - self.failed
         if ran <= 0:
             return None
-        return (time.monotonic() - self.t0) / ran * left
+        elapsed = time.monotonic() - self.t0
+        if self.cost_done > 0:
+            return elapsed * self.cost_left / self.cost_done if left else 0.0
+        return elapsed / ran * left
 
     def _show(self, label: str) -> None:
         if self.quiet:
@@ -433,13 +603,28 @@ def _label(key: TrialKey) -> str:
 Done = Callable[[TrialSpec, Optional[Dict[str, Any]], Optional[BaseException]], None]
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Pool worker initializer: leave when the sweep process is gone (killed with SIGKILL, the
+    pool cannot tell its workers, which would run their trial to the end and then wait forever)."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _run_pool(specs: Sequence[TrialSpec], workers: int, done: Done) -> None:
     """A local process pool (spawned workers: gtsam does not like fork)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+    with cf.ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_exit_with_parent,
+                                initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(run_trial, s): s for s in specs}
         try:
             for fut in cf.as_completed(futures):
@@ -455,7 +640,8 @@ def _run_dask(specs: Sequence[TrialSpec], address: str, done: Done) -> None:
     from distributed import Client, as_completed
 
     with Client(address, timeout="30s") as client:
-        futures = [client.submit(run_trial, s, key=f"trial-{s.key.digest}", pure=False) for s in specs]
+        futures = [client.submit(run_trial, s, key=f"trial-{s.key.digest}", pure=False, priority=len(specs) - n)
+                   for n, s in enumerate(specs)]  # in the order given (longest first)
         by_key = {f.key: s for f, s in zip(futures, specs)}
         try:
             for fut in as_completed(futures):
@@ -484,19 +670,19 @@ def run_sweep(specs: Sequence[TrialSpec], results: os.PathLike | str, workers: i
     """Run the trials not yet in ``results``, appending each record as it finishes."""
     t0 = time.monotonic()
     out = ResultsFile(results, poses_dir_for(results) if save_poses else None)
-    todo = [s for s in specs if s.key.id not in out.done]
+    todo = longest_first([s for s in specs if s.key.id not in out.done])
     summary = SweepSummary(len(specs), len(specs) - len(todo), 0)
-    progress = Progress(len(specs), summary.skipped, quiet)
+    progress = Progress(len(specs), summary.skipped, quiet, cost=sum(estimated_seconds(s.key) for s in todo))
 
     def done(spec: TrialSpec, record: Optional[Dict[str, Any]], err: Optional[BaseException]) -> None:
         if err is not None or record is None:
             summary.failed.append((spec.key.id, repr(err)))
             sys.stderr.write(f"\nsweep: trial {_label(spec.key)} failed: {err!r}\n")
-            progress.step(_label(spec.key), ok=False)
+            progress.step(_label(spec.key), ok=False, cost=estimated_seconds(spec.key))
             return
         out.append(record)
         summary.ran += 1
-        progress.step(_label(spec.key))
+        progress.step(_label(spec.key), cost=estimated_seconds(spec.key))
 
     try:
         if todo:
@@ -506,5 +692,6 @@ def run_sweep(specs: Sequence[TrialSpec], results: os.PathLike | str, workers: i
                 _run_pool(todo, workers, done)
     finally:
         out.close()
-        summary.seconds = time.monotonic() - t0
+    finalize(results)
+    summary.seconds = time.monotonic() - t0
     return summary

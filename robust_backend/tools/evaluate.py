@@ -1,6 +1,11 @@
 """`evaluate`: run the incremental back-end offline over a dataset (or a bag) and score it.
 
     evaluate --dataset manhattan --mode sc --outliers 100 --policy random --seed 1 --json out.json
+
+Sweeps (many trials, parallel, resumable) and their reports: see robust_backend/tools/sweep_cli.py.
+
+    evaluate --protocol quick --results quick.jsonl --report out/   [--workers N | --scheduler ADDRESS]
+    evaluate report quick.jsonl --output out/
 """
 from __future__ import annotations
 
@@ -37,7 +42,9 @@ def parse_params(items: List[str]) -> Dict[str, Any]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="sweeps: evaluate --protocol paper|quick ... (evaluate --protocol quick --help); "
+                                       "reports: evaluate report RESULTS.jsonl [--output DIR]")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--dataset", default="synthetic_grid",
                      help="catalogue name (manhattan, ring, bicocca/0.500, ...), synthetic_grid / synthetic_ring, or a g2o/TORO/iSAM file")
@@ -142,6 +149,11 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    from . import sweep_cli
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if sweep_cli.wants_sweep(argv):  # --protocol ..., report ..., compare ...
+        return sweep_cli.main(argv)
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     results = run(args)

@@ -1,0 +1,255 @@
+"""Sweeps: protocol expansion, the process pool against a real local Dask cluster, kill + resume,
+and the report. Real trials on the project's synthetic worlds (no benchmark data needed)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from robust_backend.evaluation import paper_numbers, report, sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: the tiny sweep every test here shares: 2 synthetic worlds x {gauss, dcs} x (0 + 20 outliers
+#: random / group) x seed 1 = 12 trials, about a minute of CPU
+TINY_ARGS = ["--protocol", "quick", "--datasets", "synthetic_grid,synthetic_ring", "--modes", "gauss,dcs",
+             "--outliers-counts", "0,20", "--policies", "random,group", "--seeds", "1"]
+
+
+def tiny_specs():
+    return sweep.expand(sweep.QUICK, modes=["gauss", "dcs"], datasets=["synthetic_grid", "synthetic_ring"],
+                        policies=["random", "group"], outliers=[0, 20], seeds=[1])
+
+
+def deterministic_lines(path: Path):
+    """The file's lines, in file order, less the wall-clock fields."""
+    return [sweep.comparable(json.loads(line)) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def pool_results(tmp_path_factory) -> Path:
+    """The tiny sweep, uninterrupted, in a local process pool of 2 workers."""
+    path = tmp_path_factory.mktemp("pool") / "tiny.jsonl"
+    summary = sweep.run_sweep(tiny_specs(), path, workers=2, quiet=True)
+    assert (summary.total, summary.ran, summary.skipped, summary.failed) == (12, 12, 0, [])
+    return path
+
+
+# ------------------------------------------------------------------------------- protocols
+
+
+def test_tiny_sweep_keys():
+    specs = tiny_specs()
+    keys = [s.key for s in specs]
+    assert len(keys) == len({k.id for k in keys}) == 12
+    # 0 outliers: one trial per (dataset, mode), policy and seed dropped from the key
+    zero = [k for k in keys if k.outliers == 0]
+    assert len(zero) == 4 and all(k.policy == "" and k.seed == 0 for k in zero)
+    assert {k.group_size for k in keys if k.policy == "group"} == {10}
+    assert {k.group_size for k in keys if k.policy == "random"} == {0}
+
+
+def test_paper_protocol_counts():
+    """720 trials per synthetic set and mode as the paper (the 0-outlier trial runs once and
+    counts 120 times), RRR on City10000 once per pairing, 45 real sets."""
+    specs = sweep.expand(sweep.PAPER, modes=["sc", "rrr"], stand_ins=False)
+    by = {}
+    for s in specs:
+        by.setdefault((s.key.dataset, s.key.mode), []).append(s.key)
+    assert len(by[("manhattan", "sc")]) == 1 + 5 * 4 * 30
+    assert len(by[("city10000", "rrr")]) == 1 + 5 * 4
+    assert sum(1 for (d, m) in by if m == "sc" and d.startswith("bicocca/")) == 41
+    assert len(specs) == 2 * (601 + 45) + 601 + 21
+    assert all(k.params == (("rrr.odometry_rate", 0.0),) for k in by[("manhattan", "rrr")])
+    records = [{"dataset": k.dataset, "mode": k.mode, "outliers": k.outliers, "policy": k.policy, "seed": k.seed,
+                "params": dict(k.params)} for k in by[("manhattan", "sc")]]
+    assert sum(report.weights(records)) == 720
+
+
+def test_quick_protocol_trials():
+    specs = sweep.expand(sweep.QUICK, stand_ins=False)
+    keys = [s.key for s in specs]
+    assert len(keys) == 4 * 8 + 4 + 7 * 5  # Manhattan (RRR only at 100), 7 real-world / ring sets
+    assert not [k for k in keys if k.mode == "rrr" and k.outliers > 100]
+    assert {k.outliers for k in keys if k.dataset == "manhattan" and k.mode == "sc"} == {100, 1000}
+    # an explicit count lifts RRR's cap; one trial of every (dataset, mode) first, longest first
+    lifted = sweep.expand(sweep.QUICK, modes=["rrr"], datasets=["manhattan"], outliers=[1000], stand_ins=False)
+    assert [s.key.outliers for s in lifted] == [1000] * 4
+    order = [s.key for s in sweep.longest_first(specs)]
+    assert (order[0].dataset, order[0].mode) == ("manhattan", "rrr")
+    first_round = order[:40]
+    assert len({(k.dataset, k.mode) for k in first_round}) == 40 and first_round[-1].dataset == "ring"
+    assert all(k.dataset == "manhattan" for k in order[40:])
+
+
+def test_quick_protocol_uses_stand_ins_without_data(tmp_path):
+    messages = []
+    specs = sweep.expand(sweep.QUICK, data_dir=str(tmp_path), warn=messages.append)
+    datasets = {s.key.dataset for s in specs}
+    assert datasets == {"synthetic_grid", "synthetic_ring"}
+    assert any("manhattan" in m and "synthetic_grid" in m for m in messages)
+    assert any(s.key.outliers > 0 for s in specs if s.key.dataset == "synthetic_grid")
+
+
+# --------------------------------------------------------------------------- pool vs Dask
+
+
+def test_pool_results_are_scored_and_sorted(pool_results):
+    records = [json.loads(line) for line in pool_results.read_text().splitlines()]
+    assert [r["key"] for r in records] == sorted(r["key"] for r in records)
+    by = {(r["dataset"], r["mode"], r["policy"], r["outliers"]): r for r in records}
+    for policy in ("random", "group"):
+        gauss, dcs = by[("synthetic_grid", "gauss", policy, 20)], by[("synthetic_grid", "dcs", policy, 20)]
+        assert gauss["recall"] == 0.0 and gauss["rmse_m"] > 1.0  # least squares keeps every outlier
+        assert dcs["recall"] >= 0.9 and dcs["rmse_m"] < 0.5 * gauss["rmse_m"]
+    assert all(math.isfinite(r["rmse_m"]) and r["time_s"] > 0 for r in records)
+    # trajectories of the first seed of every (dataset, mode, policy, outliers) for the plots
+    assert len(sweep.load_poses(sweep.poses_dir_for(pool_results))) == 12
+
+
+def test_dask_local_cluster_gives_the_pool_results(pool_results, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        path = tmp_path / "dask.jsonl"
+        summary = sweep.run_sweep(tiny_specs(), path, scheduler=cluster.scheduler_address, quiet=True)
+    assert (summary.ran, summary.failed) == (12, [])
+    assert sweep.diff_results(pool_results, path) == []
+    assert deterministic_lines(path) == deterministic_lines(pool_results)
+
+
+# --------------------------------------------------------------------------- kill + resume
+
+
+def _lines(path: Path) -> int:
+    try:
+        return path.read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def test_killed_sweep_resumes_to_the_same_file(pool_results, tmp_path):
+    path = tmp_path / "killed.jsonl"
+    cmd = [sys.executable, "-m", "robust_backend.tools.evaluate", *TINY_ARGS, "--workers", "1",
+           "--results", str(path)]
+    err = open(tmp_path / "stderr.txt", "w+")
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while _lines(path) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its pool worker, no clean-up
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    written = len(sweep.read_results(path))
+    assert 3 <= written < 12
+    err.seek(0)
+    progress = err.read()
+    assert "trials" in progress and "left ~" in progress
+
+    summary = sweep.run_sweep(tiny_specs(), path, workers=2, quiet=True)  # the same sweep again
+    assert (summary.skipped, summary.ran, summary.failed) == (written, 12 - written, [])
+    assert sweep.diff_results(pool_results, path) == []
+    assert deterministic_lines(path) == deterministic_lines(pool_results)
+    # the CLI says the same, and a third run has nothing left to do
+    out = subprocess.run([sys.executable, "-m", "robust_backend.tools.evaluate", "compare", str(pool_results),
+                          str(path)], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0 and "same results" in out.stdout
+    assert sweep.run_sweep(tiny_specs(), path, quiet=True).ran == 0
+
+
+def test_torn_last_line_is_dropped_and_rerun(pool_results, tmp_path):
+    lines = pool_results.read_text().splitlines()
+    path = tmp_path / "torn.jsonl"
+    path.write_text("\n".join(lines[:5]) + "\n" + lines[5][: len(lines[5]) // 2])  # a kill mid-write
+    assert len(sweep.read_results(path)) == 5
+    f = sweep.ResultsFile(path)
+    f.close()
+    assert path.read_text() == "\n".join(lines[:5]) + "\n"
+    assert len(f.done) == 5
+
+
+def test_bad_parameter_is_refused_before_the_sweep():
+    with pytest.raises(ValueError, match="dcs.nonexistent"):
+        sweep.expand(sweep.QUICK, modes=["dcs"], datasets=["synthetic_ring"], params={"dcs.nonexistent": 1})
+
+
+def test_failed_trial_is_listed_and_left_out_of_the_rmse(pool_results, tmp_path):
+    """A trial's own exception is its result (written, so not retried); the report counts it."""
+    key = sweep.make_key("synthetic_ring", "dcs", "local", 20, 1)
+    dataset = sweep._base_dataset("synthetic_ring", None)
+    from robust_backend.evaluation.sources import dataset_input
+
+    trial = dataset_input(dataset, 20, "local", 1, 0)
+    try:
+        raise RuntimeError("\nIndeterminate linear system detected while working near variable x7")
+    except RuntimeError as err:
+        record = sweep.failed_record(key, trial, err)
+    assert math.isnan(record["rmse_m"]) and record["key"] == key.id
+    assert record["error"] == "RuntimeError: Indeterminate linear system detected while working near variable x7"
+    path = tmp_path / "with_failure.jsonl"
+    path.write_text(pool_results.read_text() + sweep.canonical_line(record) + "\n")
+    report.report(path, tmp_path)
+    t3 = (tmp_path / "table_iii.md").read_text()
+    row = next(line for line in t3.splitlines() if line.startswith("| synthetic_ring | dcs")
+               or line.startswith("| synthetic_ring | **dcs**"))
+    assert "| 6 (1 failed) |" in row  # the 0-outlier trial now stands for 3 pairings
+    ours = [r["rmse_m"] for r in sweep.read_results(pool_results) if r["dataset"] == "synthetic_ring"
+            and r["mode"] == "dcs" for _ in range(3 if r["outliers"] == 0 else 1)]
+    mean = float(row.strip("|").split("|")[4].strip(" *"))
+    assert mean == pytest.approx(sum(ours) / 5, abs=0.006)
+    assert "Indeterminate linear system" in (tmp_path / "report.md").read_text()
+
+
+# ---------------------------------------------------------------------------------- report
+
+
+def test_report_tables_and_plots(pool_results, tmp_path):
+    out = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "robust_backend.tools.evaluate", "report", str(pool_results),
+                           "--output", str(out)], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    t3 = (out / "table_iii.md").read_text()
+    records = sweep.read_results(pool_results)
+    # our mean RMSE for synthetic_grid / dcs: the 0-outlier trial counts once per (policy, seed) pairing
+    grid = [r for r in records if r["dataset"] == "synthetic_grid" and r["mode"] == "dcs"]
+    rmse = [r["rmse_m"] for r in grid for _ in range(2 if r["outliers"] == 0 else 1)]
+    row = next(line for line in t3.splitlines() if line.startswith("| synthetic_grid | **dcs**"))
+    cols = [c.strip() for c in row.strip("|").split("|")]
+    assert cols[2] == "4" and float(cols[4].strip("*")) == pytest.approx(sum(rmse) / 4, abs=0.006)
+    # the paper's rows are beside ours: Manhattan SC mean 1.36 (best), Bicocca RRR 1.64 (best)
+    man = next(line for line in t3.splitlines() if line.startswith("| Manhattan | sc"))
+    assert "**1.36** ☆" in man and "26.42" in man
+    assert "**1.64** ☆" in next(line for line in t3.splitlines() if line.startswith("| Bicocca | rrr"))
+    t4 = (out / "table_iv.md").read_text()
+    assert "| synthetic_grid | dcs | 2 |" in t4 and "99.69 | 99.54" in t4
+    names = {p.name for p in out.glob("*.png")}
+    assert {"rmse_boxplot_synthetic_grid.png", "median_rmse_vs_outliers_synthetic_grid.png",
+            "trajectories_synthetic_ring.png", "trajectories_synthetic_grid_random_20.png"} <= names
+    assert all((out / n).stat().st_size > 5000 for n in names)
+    md = (out / "report.md").read_text()
+    assert "![rmse_boxplot_synthetic_grid](rmse_boxplot_synthetic_grid.png)" in md
+
+
+def test_paper_numbers_match_the_papers_text():
+    text = (REPO.parent / "shared" / "reference" / "000_eee95ad143523da0.txt")
+    if not text.is_file():
+        pytest.skip("the paper's text is not beside the checkout")
+    body = text.read_text()
+    for group, modes in paper_numbers.TABLE_III.items():
+        for mode, cell in modes.items():
+            for v in cell:
+                if v is not None:
+                    assert f"{v:g}" in body, (group, mode, v)
+    assert paper_numbers.group_of("bicocca/0.250") == "Bicocca"
