@@ -326,6 +326,12 @@ class LiveRun:
     start: float = 0.0  # time.monotonic() when the first edge was sent (the recording's clock)
 
 
+def _decided(rec: Recording) -> set:
+    """The distinct loop closures with a decision message (a changed decision is sent again)."""
+    return {(m.header.frame_id, m.child_frame_id, m.header.stamp.sec, m.header.stamp.nanosec, m.pose.pose.position.x)
+            for _, _, m in rec.decisions}
+
+
 def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple[bool, Any]]] = None,
              params: Optional[Dict[str, Any]] = None, timeout: float = 90.0, n_lc: Optional[int] = None,
              before_stop=None, bag: Optional[Path] = None, domain: Optional[int] = None) -> LiveRun:
@@ -358,7 +364,7 @@ def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple
         finished = ros.wait_until(done(len(order), n_lc), timeout)
         elapsed = time.monotonic() - start
         if finished:  # decisions travel on other topics than the path: give them a moment
-            ros.wait_until(lambda r: len({id(m) for _, _, m in r.decisions}) >= n_lc, 5.0)
+            ros.wait_until(lambda r: len(_decided(r)) >= n_lc, 20.0)
         if before_stop is not None:
             extra = before_stop(ros)
         rec = ros.snapshot()
