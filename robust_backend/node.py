@@ -412,10 +412,14 @@ class BackendNode(Node):
 
     # --------------------------------------------------------- services
     def _save(self, request, response):
+        return self._guarded("save", self._save_unsafe, response)
+
+    def _guarded(self, name: str, handler, response):
+        """A service never raises into the executor: a failure is the response (and one log line)."""
         try:
-            return self._save_unsafe(response)
+            return handler(response)
         except Exception as err:
-            response.success, response.message = False, f"save failed: {type(err).__name__}: {err}"
+            response.success, response.message = False, f"{name} failed: {type(err).__name__}: {err}"
             self.get_logger().error(response.message)
             return response
 
@@ -432,12 +436,7 @@ class BackendNode(Node):
         return response
 
     def _reset(self, request, response):
-        try:
-            return self._reset_unsafe(response)
-        except Exception as err:
-            response.success, response.message = False, f"reset failed: {type(err).__name__}: {err}"
-            self.get_logger().error(response.message)
-            return response
+        return self._guarded("reset", self._reset_unsafe, response)
 
     def _reset_unsafe(self, response):
         with self._lock:

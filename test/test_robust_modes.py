@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import Edge, EdgeKind
@@ -30,11 +31,7 @@ INFO = np.diag([1 / 0.05 ** 2, 1 / 0.05 ** 2, 1 / 0.02 ** 2])  # the noise, over
 
 
 def _truth(n: int):
-    poses = [gtsam.Pose2()]
-    for k in range(1, n):
-        turn = math.pi / 2 if k % SIDE == 0 else 0.0
-        poses.append(poses[-1].compose(gtsam.Pose2(1.0, 0.0, 0.0)).compose(gtsam.Pose2(0.0, 0.0, turn)))
-    return poses
+    return square_laps(n, SIDE)
 
 
 def _noisy(rng, rel: gtsam.Pose2, sigma) -> gtsam.Pose2:
