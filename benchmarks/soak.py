@@ -5,6 +5,10 @@ fast as it takes them. Prints one JSON object:
   shutdown) + edges refused (its counters, by reason): none lost;
 * memory: the node's VmRSS (/proc/<pid>/status) at start (up, nothing sent), middle (half the
   keyframes folded), end (everything folded), and the peak, sampled every second;
+* leak check: a fresh node started from the persisted graph (``initial_graph``) holds the same
+  graph without having streamed it; its VmRSS beside the soak node's end RSS says how much of
+  the end RSS is the graph (iSAM2's Bayes tree grows with the fill-in of the loop closures) and
+  how much the streaming left behind (``--no-restore-check`` skips it);
 * latency: the compute time of each iSAM2 update (the node's debug line per update), first
   thousand updates vs last thousand (mean / p50 / p99 / max), and the wall-clock throughput.
 
@@ -61,6 +65,25 @@ def stats(seconds: List[float]) -> Dict[str, float]:
             "p99_s": round(float(np.percentile(a, 99)), 5), "max_s": round(float(a.max()), 5)}
 
 
+def restored_rss(state: Path, params: Dict[str, object], keyframes: int, timeout: float,
+                 workdir: Path) -> Dict[str, object]:
+    """VmRSS of a fresh node that loaded the soak's persisted graph (nothing streamed)."""
+    domain = H.private_domain()
+    node_params = {k: v for k, v in params.items() if k not in ("persist_path", "persist_period")}
+    node = H.NodeProcess(domain, {**node_params, "initial_graph": str(state)}, workdir / "restored_node.log")
+    ros = H.Ros(domain)
+    start = time.monotonic()
+    try:
+        up = ros.wait_until(lambda rec: (rec.diagnostics or {}).get("keyframes") == str(keyframes)
+                            and (rec.diagnostics or {}).get("queue_length") == "0", timeout, period=0.5)
+        time.sleep(1.5)
+        rss = rss_kib(node.proc.pid)
+    finally:
+        ros.close()
+        rc = node.stop(timeout=120.0)
+    return {"loaded": up, "rss_kib": rss, "load_s": round(time.monotonic() - start, 1), "returncode": rc}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", default="city10000")
@@ -74,6 +97,7 @@ def main(argv=None) -> int:
     ap.add_argument("--in-flight", type=int, default=1000,
                     help="odometry edges sent but not yet received by the node before the sender waits")
     ap.add_argument("--workdir")
+    ap.add_argument("--no-restore-check", action="store_true", help="skip the restored-graph RSS comparison")
     args = ap.parse_args(argv)
 
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="soak_"))
@@ -186,6 +210,10 @@ def main(argv=None) -> int:
         poses = H.path_poses(rec.paths[-1][1], order)
         if dataset.ground_truth:
             result["rmse_m"] = round(rmse_xy(poses, dataset.ground_truth, align=not dataset.ground_truth_in_graph_frame), 4)
+    if finished and state.exists() and not args.no_restore_check:
+        result["restored"] = restored_rss(state, params, len(order), args.timeout, workdir)
+        if result["restored"].get("rss_kib") and rss_end:
+            result["restored"]["end_rss_over_restored"] = round(rss_end / result["restored"]["rss_kib"], 3)
     (workdir / "samples.json").write_text(json.dumps(samples))
     print(json.dumps(result, indent=1))
     ok = finished and result["lost"] == 0 and proc.returncode == 0

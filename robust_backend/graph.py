@@ -225,9 +225,12 @@ class Backend:
             self._create_keyframe(edge.source, edge.stamp)
         if edge.source not in self.keyframe_ordinal:
             raise self._unknown(edge.source)
-        newest_stamp = self.keyframe_stamp.get(self.newest_keyframe, 0.0)
-        if edge.target not in self.keyframe_ordinal and edge.stamp and newest_stamp and edge.stamp < newest_stamp:
-            raise EdgeRejected("out_of_order_stamp", f"odometry {edge.source}->{edge.target} stamped {edge.stamp:.3f} s, before the newest keyframe ({newest_stamp:.3f} s)")
+        # compared with its own source, not the newest keyframe: one odometry edge stamped far ahead
+        # (a dead end) must not make every later edge of the chain out of order
+        source_stamp = self.keyframe_stamp.get(edge.source, 0.0)
+        if edge.target not in self.keyframe_ordinal and edge.stamp and source_stamp and edge.stamp < source_stamp:
+            raise EdgeRejected("out_of_order_stamp", f"odometry {edge.source}->{edge.target} stamped {edge.stamp:.3f} s, "
+                                                     f"before its source keyframe ({source_stamp:.3f} s)")
         if edge.target not in self.keyframe_ordinal:
             self._create_keyframe(edge.target, edge.stamp)
         # never a group already folded: after an idle flush folded part of a group (or for odometry

@@ -7,8 +7,13 @@ keyframe count; what a live run must add so that its groups hold the same edges 
 run of the same stream:
 
 * a loop closure naming a keyframe that odometry has not created yet is *held* and submitted as
-  soon as the keyframe exists (it expires, and is refused as ``future_keyframe``, once odometry
-  stamped after it has arrived, or once odometry has been quiet for ``reorder_window``);
+  soon as the keyframe exists. It expires, and is refused as ``future_keyframe``, once odometry
+  has continued from a keyframe stamped after it (the keyframe should exist by then), after
+  ``hold_timeout`` not counting the time spent in updates, or at an idle flush. Not after a short
+  silence of the odometry topic: under load one topic can stall for seconds while the other
+  keeps coming, and a valid loop closure must not be lost to that. The odometry watermark is the
+  stamp of a keyframe odometry continued *from*, so one odometry edge stamped far ahead (a dead
+  end the chain never continues from) cannot expire every held loop closure;
 * a complete group is folded only when it is *settled*: a loop closure stamped after the group's
   last keyframe has arrived (the loop-closure topic is in stamp order, so nothing of the group
   is still in flight), or ``reorder_window`` has passed since the group became complete, not
@@ -32,6 +37,7 @@ from .graph import Backend, EdgeRejected, UpdateReport
 class LiveSettings:
     reorder_window: float = 0.2  # s
     flush_timeout: float = 1.0  # s
+    hold_timeout: float = 10.0  # s, not counting time spent in updates
 
 
 @dataclass
@@ -68,12 +74,11 @@ class LiveGraph:
         self.order: List[int] = []  # keyframe ids in creation order
         self._max_id: Optional[int] = None
         self._group_started: Dict[int, Tuple[float, float]] = {}  # group -> (arrival of its first keyframe, _busy then)
-        self._held: List[Tuple[Edge, float]] = []
+        self._held: List[Tuple[Edge, float, float]] = []  # (edge, arrival, _busy then)
         self._next_group = 0
         self._lc_watermark = float("-inf")  # newest stamp of a loop closure received (queued or held)
-        self._odom_watermark = float("-inf")
+        self._odom_watermark = float("-inf")  # newest stamp of a keyframe odometry continued from
         self._last_arrival = float("-inf")
-        self._last_odometry = float("-inf")
         self._last_update_end = float("-inf")
         self._busy = 0.0  # s spent in updates so far
 
@@ -84,7 +89,7 @@ class LiveGraph:
         if edge.kind is EdgeKind.ODOMETRY:
             return self._offer_odometry(edge, now)
         if self._is_future(edge):
-            self._held.append((edge, now))
+            self._held.append((edge, now, self._busy))
             self._lc_watermark = max(self._lc_watermark, edge.stamp)
             return []
         refusal = self._submit(edge)
@@ -93,18 +98,16 @@ class LiveGraph:
         return [refusal] if refusal else []
 
     def _offer_odometry(self, edge: Edge, now: float) -> List[Refusal]:
-        self._last_odometry = now
-        known = len(self.backend.keyframe_ordinal)
         refusal = self._submit(edge)
         if refusal is not None:
             return [refusal]
-        self._odom_watermark = max(self._odom_watermark, edge.stamp)
+        self._odom_watermark = max(self._odom_watermark, self.backend.keyframe_stamp.get(edge.source, edge.stamp))
         ordinal = self.backend.keyframe_ordinal
         created = sorted((ordinal[k], k) for k in {edge.source, edge.target} if ordinal.get(k, -1) >= len(self.order))
         for _, keyframe in created:
             self._created(keyframe, now)
         refusals = self._release()
-        refusals += self._expire(lambda e, _t: e.stamp < self._odom_watermark)
+        refusals += self._expire(lambda e, _t, _b: e.stamp < self._odom_watermark)
         return refusals
 
     def _created(self, keyframe: int, now: float) -> None:
@@ -129,19 +132,19 @@ class LiveGraph:
     def _release(self) -> List[Refusal]:
         """Submit held loop closures whose keyframes now exist, in arrival order."""
         known = self.backend.keyframe_ordinal
-        ready = [(e, t) for e, t in self._held if e.source in known and e.target in known]
+        ready = [h for h in self._held if h[0].source in known and h[0].target in known]
         if not ready:
             return []
-        self._held = [(e, t) for e, t in self._held if not (e.source in known and e.target in known)]
-        return [r for r in (self._submit(e) for e, _ in ready) if r is not None]
+        self._held = [h for h in self._held if not (h[0].source in known and h[0].target in known)]
+        return [r for r in (self._submit(h[0]) for h in ready) if r is not None]
 
-    def _expire(self, stale: Callable[[Edge, float], bool]) -> List[Refusal]:
+    def _expire(self, stale: Callable[[Edge, float, float], bool]) -> List[Refusal]:
         """Give up on held loop closures: submitting them now gets their refusal."""
-        gone = [(e, t) for e, t in self._held if stale(e, t)]
+        gone = [h for h in self._held if stale(*h)]
         if not gone:
             return []
-        self._held = [(e, t) for e, t in self._held if not stale(e, t)]
-        return [r for r in (self._submit(e) for e, _ in gone) if r is not None]
+        self._held = [h for h in self._held if not stale(*h)]
+        return [r for r in (self._submit(h[0]) for h in gone) if r is not None]
 
     # ------------------------------------------------------------ policy
     def group_of_ordinal(self, ordinal: int) -> int:
@@ -165,13 +168,13 @@ class LiveGraph:
         started, busy = self._group_started.get(self._next_group + 1, (now, self._busy))
         return (now - started) - (self._busy - busy)
 
-    def _hold_expires(self, held_at: float) -> float:
-        """A held loop closure waits ``reorder_window`` of odometry silence after its arrival."""
-        return max(held_at, self._last_odometry, self._last_update_end) + self.settings.reorder_window
+    def _hold_expires(self, held_at: float, busy_then: float) -> float:
+        """A held loop closure waits ``hold_timeout`` after its arrival, not counting updates since."""
+        return held_at + self.settings.hold_timeout + (self._busy - busy_then)
 
     def _held_expired(self, now: float) -> bool:
         """The first held edge is the oldest, so it expires first."""
-        return bool(self._held) and now >= self._hold_expires(self._held[0][1])
+        return bool(self._held) and now >= self._hold_expires(*self._held[0][1:])
 
     def _idle(self, now: float) -> bool:
         return now - self._quiet_since(self._last_arrival) >= self.settings.flush_timeout
@@ -191,7 +194,7 @@ class LiveGraph:
         times = []
         w = self.settings.reorder_window
         if self._held:
-            times.append(self._hold_expires(self._held[0][1]))
+            times.append(self._hold_expires(*self._held[0][1:]))
         if self.backend.complete_groups():
             times.append(now + max(0.0, w - self._open_time(now)))
         if self.backend.pending() or self._held:
@@ -205,7 +208,7 @@ class LiveGraph:
         if action is None:
             return result
         if action == "expire":
-            result.refusals = self._expire(lambda e, t: now >= self._hold_expires(t))
+            result.refusals = self._expire(lambda e, t, b: now >= self._hold_expires(t, b))
             return result
         began = self._clock()
         try:
@@ -213,7 +216,7 @@ class LiveGraph:
                 report = self.backend.step()
                 result.reports = [report] if report is not None else []
             else:
-                result.refusals = self._expire(lambda e, t: True)
+                result.refusals = self._expire(lambda e, t, b: True)
                 result.reports = self.backend.flush()
         except Exception as err:  # the node must keep running; counted as solver_error
             result.error = f"{type(err).__name__}: {err}"

@@ -43,8 +43,8 @@ from .graph import Backend
 from .live import FoldResult, LiveGraph, LiveSettings, Refusal
 from .robust import State
 
-RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "diagnostics_period", "output_dir",
-           "markers.line_width", "persist_period")
+RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "hold_timeout", "diagnostics_period",
+           "output_dir", "markers.line_width", "persist_period")
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
 
@@ -108,7 +108,8 @@ class BackendNode(Node):
         self.mode_name = str(self.values["mode"])
         self.dim = int(self.values["dim"])
         self.live = LiveGraph(self.backend, LiveSettings(float(self.values["reorder_window"]),
-                                                         float(self.values["flush_timeout"])))
+                                                         float(self.values["flush_timeout"]),
+                                                         float(self.values["hold_timeout"])))
         self.types = rclpy_types()
         self._lock = threading.Lock()  # the Backend and LiveGraph
         self._stats_lock = threading.Lock()  # counters and the status snapshot
@@ -190,6 +191,8 @@ class BackendNode(Node):
                 self.live.settings.reorder_window = float(p.value)
             elif p.name == "flush_timeout":
                 self.live.settings.flush_timeout = float(p.value)
+            elif p.name == "hold_timeout":
+                self.live.settings.hold_timeout = float(p.value)
             elif p.name == "diagnostics_period":
                 self.diagnostics_timer.timer_period_ns = int(float(p.value) * 1e9)
         self.inbox.wake()

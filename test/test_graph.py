@@ -138,6 +138,20 @@ def test_out_of_order_stamp_is_refused():
     assert err.value.reason == "out_of_order_stamp"
 
 
+def test_one_odometry_stamped_far_ahead_does_not_end_the_chain():
+    """A valid odometry edge stamped an hour ahead (a dead end the chain never continues from):
+    the next clean odometry is compared with its own source keyframe and still taken."""
+    b = backend(update_every=1)
+    for k in range(3):
+        b.submit(Edge(k, k + 1, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=float(k + 1)))
+    b.submit(Edge(3, 900, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=3600.0))
+    for k in range(3, 6):
+        b.submit(Edge(k, k + 1, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=float(k + 1)))
+    b.flush()
+    assert b.rejected == {} and set(range(7)) <= set(b.poses())
+    assert b.poses()[6].x() == pytest.approx(6.0, abs=1e-6)
+
+
 def test_unknown_mode_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown robust mode 'nope'"):
         make_mode("nope", 2)

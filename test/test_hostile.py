@@ -412,9 +412,9 @@ def test_hostile_messages_into_the_live_node(tmp_path):
             d = rec.diagnostics or {}
             return d.get("queue_length") == "0" and int(d.get("keyframes", 0)) > 0
 
-        # Every message must be accounted for (graph or refusal). Not every clean keyframe need
-        # make it: a hostile odometry edge that is valid but stamped far ahead makes the next clean
-        # one out_of_order_stamp, and the rest of the chain unknown_keyframe (a known weakness, #8).
+        # Every message must be accounted for (graph or refusal), and every clean odometry edge is in
+        # the graph: a hostile odometry edge that is valid but stamped far ahead (a dead end) must not
+        # make the rest of the chain out_of_order_stamp / unknown_keyframe.
         ok = ros.wait_until(settled, 240.0)  # generous: CI machines are loaded
         assert ok, (ros.snapshot().diagnostics, node.log()[-4000:])
         time.sleep(1.5)  # idle flush of anything still held
@@ -432,6 +432,9 @@ def test_hostile_messages_into_the_live_node(tmp_path):
     refused = sum(counters.values())
     assert len(doc["edges"]) + refused == len(messages), (len(doc["edges"]), counters, len(messages))
     assert refused >= len(hostile) // 2 and counters.get("solver_error", 0) == 0
+    in_graph = {(e.source, e.target) for e in map(persist.edge_from_record, doc["edges"]) if e.kind is EdgeKind.ODOMETRY}
+    lost = [(e.source, e.target) for e in stream.edges if e.kind is EdgeKind.ODOMETRY and (e.source, e.target) not in in_graph]
+    assert lost == [], (lost[:5], counters)
     assert sum(1 for line in log.splitlines() if "WARN" in line and "refused" in line) == refused
     poses = rec.paths[-1][1].poses
     xy = np.array([[p.pose.position.x, p.pose.position.y] for p in poses])

@@ -106,21 +106,39 @@ def test_a_loop_closure_naming_a_keyframe_that_never_comes_expires_once():
     odo = _odometry(6)
     for e in odo[:3]:
         live.offer(e, 0.0)
-    bogus = Edge(99999, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 3.0)
+    bogus = Edge(99999, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 2.5)
     assert live.offer(bogus, 0.0) == []
-    refusals = live.offer(odo[3], 0.01)  # odometry stamped after it: the keyframe should exist by now
+    # odometry continuing from a keyframe stamped after it (3.0 s): the keyframe should exist by now
+    refusals = live.offer(odo[3], 0.01)
     assert [r.reason for r in refusals] == ["future_keyframe"]
     assert live.backend.rejected["future_keyframe"] == 1 and live.held() == 0
 
 
-def test_held_loop_closure_expires_when_odometry_goes_quiet():
+def test_a_dead_end_odometry_stamped_far_ahead_does_not_expire_held_loop_closures():
+    live, clock = _live(settings=BackendSettings(update_every=10))
+    odo = _odometry(6)
+    for e in odo[:3]:
+        live.offer(e, 0.0)
+    early = Edge(5, 0, gtsam.Pose2(-5, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 5.0)
+    assert live.offer(early, 0.0) == []
+    assert live.offer(Edge(3, 900, gtsam.Pose2(1, 0, 0), np.eye(3) * 10, EdgeKind.ODOMETRY, 3600.0), 0.01) == []
+    for e in odo[3:5]:
+        assert live.offer(e, 0.02) == []
+    assert live.held() == 0 and live.backend.loop_closures[0].edge is early
+
+
+def test_held_loop_closure_survives_an_odometry_stall_and_expires_after_hold_timeout():
+    """Under load the odometry topic can stall for seconds while loop closures keep coming:
+    a held loop closure waits hold_timeout (10 s), not reorder_window, and update time does not count."""
     live, clock = _live(settings=BackendSettings(update_every=10), window=0.2)
     for e in _odometry(3):
         live.offer(e, 0.0)
     live.offer(Edge(50, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 100.0), 0.0)
-    assert live.due(0.1) is None
-    assert live.next_deadline(0.1) == pytest.approx(0.2)
-    result = live.fold(0.25)
+    for t in (0.3, 2.0, 5.0, 9.0):  # other loop closures keep the stream from going idle
+        live.offer(Edge(3, 1, gtsam.Pose2(2, 0.01 * t, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, t), t)
+        assert live.due(t + 0.01) != "expire" and live.held() == 1
+    assert live.next_deadline(9.5) == pytest.approx(10.0)
+    result = live.fold(10.0)
     assert result.action == "expire" and [r.reason for r in result.refusals] == ["future_keyframe"]
 
 

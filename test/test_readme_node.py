@@ -35,3 +35,11 @@ def test_readme_documents_topics_services_and_how_to_run():
                    "ros2 run robust_backend backend_node --ros-args --params-file config/backend.yaml",
                    ".venv/bin/backend_node --ros-args", "make demo"):
         assert needle in text, needle
+
+
+def test_config_yaml_is_the_generated_one():
+    """config/backend.yaml (what `ros2 run ... --params-file` users start from) lists every
+    parameter with its default: it is generated, and must not drift from the specs."""
+    path = README.parent / "config" / "backend.yaml"
+    assert path.read_text() == P.yaml_text(P.node_parameters()), \
+        "config/backend.yaml is stale; regenerate it: python -m robust_backend.parameters --yaml config/backend.yaml"
