@@ -482,6 +482,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: BLE001
+        # rclpy's SIGINT handler shuts the context down; if that lands while the executor builds its
+        # wait set, spin raises RCLError ("the given context is not valid") instead of
+        # ExternalShutdownException (seen once in 2000+ s under load): a shutdown, not a fault
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.stop()
