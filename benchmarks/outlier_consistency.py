@@ -1,7 +1,8 @@
 """How many injected false loop closures agree with the ground truth, i.e. no back-end can reject them.
 
-A local outlier joins two poses a few steps apart with a random measurement; now and then that
-measurement lands near the true relative pose. Such an edge is "false" by construction but
+A local outlier joins two poses a few steps apart; its measurement (the paper's exact identity,
+Vertigo's ``-p``, by default; or a small random transform with ``--no-perfect``) now and then lands
+near the true relative pose, e.g. where the robot turned on the spot or came back. Such an edge is "false" by construction but
 consistent with the map, so accepting it costs nothing and every robust mode accepts it: it
 caps the recall any method can reach. For each trial (policy x outlier count x seed) this counts
 the injected edges whose chi2 against the ground truth, ``r^T Omega r`` with
@@ -9,7 +10,7 @@ the injected edges whose chi2 against the ground truth, ``r^T Omega r`` with
 Max-Mixtures' switching point (the chi2 where the null component wins, with ``mm.scale`` 1e-12 and
 ``mm.weight`` 0.01). Prints one JSON object:
 
-    python benchmarks/outlier_consistency.py [--dataset manhattan] [--outliers 100 1000]
+    python benchmarks/outlier_consistency.py [--dataset manhattan] [--outliers 100 1000] [--no-perfect]
                                              [--policies random local group localgroup] [--seeds 1 2 3]
 """
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
 from robust_backend.edges import tangent_dim
+from robust_backend.evaluation.consistency import outlier_chi2
 from robust_backend.robust.rrr import chi2_quantile
 
 
@@ -33,15 +35,9 @@ def mm_switch_chi2(dof: int, scale: float = 1e-12, weight: float = 0.01) -> floa
     return 2.0 * (math.log((1.0 - weight) / weight) - 0.5 * dof * math.log(scale))
 
 
-def outlier_chi2(dataset) -> np.ndarray:
-    """chi2 of every injected edge of ``dataset`` at the ground truth."""
-    gt = dataset.ground_truth
-    out: List[float] = []
-    for i in dataset.false_loop_closures:
-        e = dataset.edges[i]
-        r = np.asarray(gt[e.source].between(gt[e.target]).localCoordinates(e.measurement))
-        out.append(float(r @ np.asarray(e.information) @ r))
-    return np.asarray(out)
+def mm_switch_chi2(dof: int, scale: float = 1e-12, weight: float = 0.01) -> float:
+    """chi2 above which MM's null component (information x scale, weight w) is the likelier one."""
+    return 2.0 * (math.log((1.0 - weight) / weight) - 0.5 * dof * math.log(scale))
 
 
 def main(argv=None) -> int:
@@ -50,6 +46,8 @@ def main(argv=None) -> int:
     p.add_argument("--outliers", type=int, nargs="+", default=[100, 1000])
     p.add_argument("--policies", nargs="+", default=["random", "local", "group", "localgroup"])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--no-perfect", action="store_true",
+                   help="random outlier measurements (Vertigo's default) instead of the paper's exact identities")
     args = p.parse_args(argv)
     base = load(args.dataset)
     if not base.ground_truth:
@@ -61,11 +59,11 @@ def main(argv=None) -> int:
     for policy in args.policies:
         for count in args.outliers:
             for seed in args.seeds:
-                chi2 = outlier_chi2(inject(base, count, policy, seed=seed))
+                chi2 = outlier_chi2(inject(base, count, policy, perfect=not args.no_perfect, seed=seed))
                 trials.append({"policy": policy, "outliers": count, "seed": seed,
                                "within_95": int((chi2 < bound).sum()), "within_mm_switch": int((chi2 < mm_bound).sum()),
                                "best_recall": round(1.0 - float((chi2 < bound).sum()) / count, 4)})
-    print(json.dumps({"dataset": args.dataset, "dof": dof, "chi2_95": round(bound, 3),
+    print(json.dumps({"dataset": args.dataset, "perfect": not args.no_perfect, "dof": dof, "chi2_95": round(bound, 3),
                       "mm_switch_chi2": round(mm_bound, 3), "trials": trials}, indent=1))
     return 0
 

@@ -2,6 +2,7 @@
 and the report. Real trials on the project's synthetic worlds (no benchmark data needed)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -11,9 +12,14 @@ import sys
 import time
 from pathlib import Path
 
+import gtsam
+import numpy as np
 import pytest
 
-from robust_backend.evaluation import paper_numbers, report, sweep
+from robust_backend.datasets import synthetic
+from robust_backend.datasets.outliers import inject
+from robust_backend.edges import Edge, EdgeKind
+from robust_backend.evaluation import consistency, paper_numbers, report, sweep
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -234,12 +240,36 @@ def test_report_tables_and_plots(pool_results, tmp_path):
     assert "**1.64** ☆" in next(line for line in t3.splitlines() if line.startswith("| Bicocca | rrr"))
     t4 = (out / "table_iv.md").read_text()
     assert "| synthetic_grid | dcs | 2 |" in t4 and "99.69 | 99.54" in t4
+    # the ceiling column: the oracle recall of the same draws, recomputed here from the generator
+    noisy = [r for r in grid if r["outliers"] > 0]
+    want = 100.0 * sum(consistency.recall_ceiling(r) for r in noisy) / len(noisy)
+    dcs4 = next(line for line in t4.splitlines() if line.startswith("| synthetic_grid | dcs"))
+    assert float(dcs4.strip("|").split("|")[5]) == pytest.approx(want, abs=0.006)
     names = {p.name for p in out.glob("*.png")}
     assert {"rmse_boxplot_synthetic_grid.png", "median_rmse_vs_outliers_synthetic_grid.png",
             "trajectories_synthetic_ring.png", "trajectories_synthetic_grid_random_20.png"} <= names
     assert all((out / n).stat().st_size > 5000 for n in names)
     md = (out / "report.md").read_text()
     assert "![rmse_boxplot_synthetic_grid](rmse_boxplot_synthetic_grid.png)" in md
+
+
+def test_consistent_outliers_are_the_ones_that_agree_with_the_ground_truth():
+    """An injected edge equal to the true relative pose is consistent (no back-end can reject it
+    for a reason), one 3 m off is not; the recall ceiling of a record follows."""
+    ds = synthetic.generate("synthetic_grid")
+    gt = ds.ground_truth
+    info = np.diag([100.0, 100.0, 400.0])
+    honest = Edge(3, 40, gt[3].between(gt[40]), info, EdgeKind.LOOP_CLOSURE, 0.0)
+    off = Edge(5, 60, gt[5].between(gt[60]).compose(gtsam.Pose2(3.0, 0.0, 0.0)), info, EdgeKind.LOOP_CLOSURE, 0.0)
+    n = len(ds.edges)
+    spoiled = dataclasses.replace(ds, edges=ds.edges + [honest, off], false_loop_closures=[n, n + 1])
+    chi2 = consistency.outlier_chi2(spoiled)
+    assert chi2[0] == pytest.approx(0.0, abs=1e-9) and chi2[1] == pytest.approx(900.0, rel=1e-6)
+    assert consistency.consistent_outliers(spoiled) == 1
+    record = {"dataset": "synthetic_grid", "outliers": 20, "policy": "local", "seed": 1, "group_size": 0, "perfect": True}
+    drawn = inject(ds, 20, "local", perfect=True, seed=1)
+    assert consistency.recall_ceiling(record) == pytest.approx(1 - consistency.consistent_outliers(drawn) / 20)
+    assert math.isnan(consistency.recall_ceiling({**record, "outliers": 0}))
 
 
 def test_paper_numbers_match_the_papers_text():

@@ -21,6 +21,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from . import paper_numbers as paper
+from .consistency import recall_ceiling
 from .sweep import OUTLIER_POLICIES, PAPER_PARAMS, load_poses, poses_dir_for, read_results
 
 MODE_COLORS = {"sc": "tab:red", "mm": "tab:blue", "rrr": "tab:green", "gauss": "0.25", "dcs": "tab:orange"}
@@ -74,6 +75,7 @@ class Cell:
     precision: float = math.nan
     recall: float = math.nan
     pr_trials: int = 0
+    ceiling: float = math.nan  # mean best reachable recall (see consistency.py)
     failed: int = 0  # trials that raised (``error`` in the record); in ``trials``, not in the RMSE
     accepted: float = math.nan  # mean accepted loop closures (of ``closures``), trials as they are
     closures: float = math.nan
@@ -103,6 +105,9 @@ def cells(records: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, Cell]]:
             c.precision = 100.0 * float(np.mean([r["precision"] for r in noisy]))
             c.recall = 100.0 * float(np.mean([r["recall"] for r in noisy]))
             c.pr_trials = len(noisy)
+            reachable = _finite(recall_ceiling(r) for r in noisy)
+            if len(reachable) == len(noisy):
+                c.ceiling = 100.0 * float(np.mean(reachable))
         plain = [r for r, _ in rows if r["outliers"] == 0 and not r.get("error")]
         if plain:
             c.accepted = float(np.mean([r["accepted"] for r in plain]))
@@ -182,10 +187,13 @@ def table_iv(stats: Mapping[str, Mapping[str, Cell]]) -> str:
         "",
         "Over the trials with injected outliers (recall 100 % = every false loop closure rejected, "
         "precision 100 % = no true one rejected). Continuous weights (SC) are scored at each trial's "
-        "max-F threshold, as in the paper.",
+        "max-F threshold, as in the paper. Ceiling: the mean recall of an oracle that rejects exactly "
+        "the injected outliers outside the 95 % chi2 bound of the ground truth; the others agree with "
+        "the true map and look like true loop closures to any back-end "
+        "(`robust_backend/evaluation/consistency.py`, `benchmarks/outlier_consistency.py`).",
         "",
-        "| dataset | mode | trials | precision | recall | paper precision | paper recall |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| dataset | mode | trials | precision | recall | ceiling | paper precision | paper recall |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for group in sorted(set(stats) | set(paper.TABLE_IV), key=_group_sort):
         row = stats.get(group, {})
@@ -198,6 +206,7 @@ def table_iv(stats: Mapping[str, Mapping[str, Cell]]) -> str:
             lines.append("| " + " | ".join([
                 group, mode, str(c.pr_trials) if c else "0",
                 _f(c.precision) if c and c.pr_trials else "–", _f(c.recall) if c and c.pr_trials else "–",
+                _f(c.ceiling) if c and c.pr_trials else "–",
                 _p(p[0]) if p else "", _p(p[1]) if p else "",
             ]) + " |")
     lines.append("")
