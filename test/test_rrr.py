@@ -313,3 +313,41 @@ def test_rrr_joint_test_needs_a_compatible_link_per_candidate(joint_test, accept
     assert backend.decisions[bad].accepted is accepted
     assert backend.in_graph(bad) is accepted
     assert all(backend.decisions[i].accepted for i in backend.loop_closures if i != bad)
+
+
+def test_finish_rounds_are_bounded():
+    # everything waits for the end of the stream (one update, then flush): the backlog (A, B and the
+    # false group F, which passes intra and fails the joint test) is run by finish() in slices of at
+    # most max_clusters_per_update intra tests and max_solves_per_update joint solves, one finish()
+    # call per decision change; the old finish() ran it all in one call (two joint solves there)
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    params = {"rrr.cluster_window": 3, "rrr.max_clusters_per_update": 1, "rrr.max_solves_per_update": 1}
+    stream = robot_stream(ds)
+    backend = Backend(make_mode("rrr", 2, params), BackendSettings(dim=2, update_every=1000))
+    mode = backend.mode
+    calls, slices = [], []
+    finish, finish_slice = mode.finish, mode._finish_slice
+
+    def counted(fn, log):
+        def wrapper(*args):
+            before = dict(mode.stats)
+            out = fn(*args)
+            log.append({k: mode.stats[k] - before[k] for k in before})
+            return out
+        return wrapper
+
+    mode.finish = counted(finish, calls)
+    mode._finish_slice = counted(finish_slice, slices)
+    for edge in stream.edges:
+        backend.submit(edge)
+        assert backend.step() is None
+    backend.flush()
+    assert len(calls) >= 3 and slices
+    assert all(s["intra_tests"] <= 1 and s["joint_solves"] <= 1 for s in slices)
+    assert all(c["joint_solves"] <= 1 for c in calls)
+    assert sum(c["joint_solves"] for c in calls) >= 2  # F failed the joint test, then A + B passed
+    assert calls[-1] == {k: 0 for k in calls[-1]}  # the last call: nothing left, empty selection
+    false = stream.false_loop_closure_ordinals
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), index
+    assert sorted(lc_factor_keys(backend)) == sorted(A + B)

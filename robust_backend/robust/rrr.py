@@ -26,7 +26,13 @@ Bounded work per update (the stream never waits for a backlog): at most
 the part of the graph the candidates can influence (see :func:`components`), started from the live
 iSAM2 estimate; candidates over the budget wait for the next update, re-tests of rejected clusters
 only fill what is left of it. Clusters still open when the stream ends, and any backlog, are
-tested without the bound by :meth:`RRRMode.finish`, which the graph calls at flush.
+tested by :meth:`RRRMode.finish`, which the graph calls at flush until it returns an empty
+selection. Its rounds are bounded the same way (at most ``rrr.max_clusters_per_update`` intra tests
+and ``rrr.max_solves_per_update`` joint solves per slice): a finish round is what one unbounded
+pass over the backlog decides (every closed cluster intra-tested, then one joint test of all
+candidates and due re-tests, from the estimate at the round's start), cut into slices; each
+finish call returns the first slice that changes a decision (slices that change none, e.g. intra
+tests that pass, run on in the same call, since an empty selection ends the graph's loop).
 
 Conventions taken from the RRR code (github.com/ylatif/rrr, 2012): chi2 values are ``r^T Omega r``
 (twice GTSAM's factor error); a single link is tested with ``d - 1`` degrees of freedom and a set
@@ -205,6 +211,8 @@ class Cluster:
     good: List[int] = field(default_factory=list)  # members that passed the per-link test
     tested_version: int = -1  # accepted-set version at its last joint test
     tested_chi2: float = math.inf  # its chi2 at the live estimate when last tested
+    span: Tuple[int, int] = (0, 0)  # odometry span of ``good`` (set when it passes intra)
+    links: Any = None  # gtsam graph of the ``good`` links (set when it passes intra)
 
 
 def range_distance(value: int, lo: int, hi: int) -> int:
@@ -248,6 +256,15 @@ class JointResult:
     ok: bool
 
 
+@dataclass
+class FinishRound:
+    """One end-of-stream round in progress (see the module doc): the estimate its joint solves
+    start from, and the joint test's remaining candidates once formed."""
+
+    estimate: gtsam.Values
+    group: Optional[List[int]] = None
+
+
 class RRRMode(RobustMode):
     name = "rrr"
 
@@ -265,6 +282,9 @@ class RRRMode(RobustMode):
         # odometry, indexed by ordinal (creation order) of the keyframe it creates
         self._ordinal: Dict[int, int] = {}
         self._keyframes: List[int] = []
+        self._keys: List[int] = []  # pose key per ordinal
+        self._dr_values = gtsam.Values()  # dead reckoning of every keyframe (intra start values)
+        self._chains: Dict[int, Tuple[int, gtsam.NonlinearFactorGraph]] = {}  # lo -> (hi, odometry lo..hi)
         self._odometry: List[Optional[gtsam.NonlinearFactor]] = []
         self._dead_reckoning: List[Pose] = []
         self._odometry_seen = 0
@@ -283,6 +303,7 @@ class RRRMode(RobustMode):
         self._version = 0  # bumped whenever the accepted set changes
         self._in_graph: set = set()
         self._changed: set = set()  # loop closures whose state changed since the last selection
+        self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
         self.stats: Dict[str, int] = {"intra_tests": 0, "joint_solves": 0, "revoked": 0, "recovered": 0}
 
     # ------------------------------------------------------------------ RobustMode interface
@@ -304,19 +325,53 @@ class RRRMode(RobustMode):
         self._unclustered.extend(new)
         self._cluster_pending()
         self._close(self._newest())
+        if self._round is not None:  # a finish round cut short (the graph's round limit): its
+            if self._round.group:    # untested candidates wait, as over-budget ones do
+                self._candidates = self._round.group + self._candidates
+            self._round = None
         return self._work(view, bounded=True)
 
     def finish(self, view: GraphView) -> Selection:
-        """End of the stream: close every open cluster and test until a decision changes or no
-        work is left (the graph calls this again after applying each non-empty selection)."""
+        """End of the stream: close every open cluster and run the backlog in bounded slices (module
+        doc); returns the first slice that changes a decision, empty only when no work is left (the
+        graph calls this again after applying each non-empty selection)."""
         self._sync(view)
         self._cluster_pending()
         self._close(math.inf)
-        while self._closed or self._candidates:
-            selection = self._work(view, bounded=False)
-            if selection.add or selection.remove or selection.decided:
+        while True:
+            if self._round is None:
+                if not (self._closed or self._candidates or self._retest_due()):
+                    return Selection()
+                self._round = FinishRound(gtsam.Values(view.estimate))
+            selection = self._finish_slice()
+            if not selection.empty():
                 return selection
-        return self._work(view, bounded=False)
+
+    def _finish_slice(self) -> Selection:
+        """One bounded slice of the finish round in progress: intra tests of closed clusters, then
+        (once none is left) the round's joint test, ``rrr.max_solves_per_update`` solves at a time."""
+        round_ = self._round
+        accepted_before = set(self._accepted)
+        budget = self.config["rrr.max_clusters_per_update"]
+        tested = 0
+        while self._closed and tested < budget:
+            self._intra(self.clusters[self._closed.pop(0)])
+            tested += 1
+        if not self._closed:
+            if round_.group is None:
+                group, self._candidates = self._candidates, []
+                group.extend(self._recoverable(round_.estimate, math.inf))
+                self._prepare(group, round_.estimate)
+                round_.group = group
+            if round_.group:
+                round_.group = self._inter(round_.group, round_.estimate, self.config["rrr.max_solves_per_update"])
+            if not round_.group:
+                self._round = None
+        return self._selection(accepted_before)
+
+    def _retest_due(self) -> bool:
+        """A rejected cluster has not been looked at since the accepted set last changed."""
+        return any(c.state is ClusterState.REJECTED and c.tested_version != self._version for c in self.clusters)
 
     def cluster_of(self, lc_index: int) -> int:
         """Cluster id of a loop closure (-1 while it waits for its keyframes' odometry)."""
@@ -346,6 +401,9 @@ class RRRMode(RobustMode):
     def _new_keyframe(self, keyframe: int, factor: Optional[gtsam.NonlinearFactor], pose: Pose) -> None:
         self._ordinal[keyframe] = len(self._keyframes)
         self._keyframes.append(keyframe)
+        key = pose_key(keyframe)
+        self._keys.append(key)
+        self._dr_values.insert(key, pose)
         self._odometry.append(factor)
         self._dead_reckoning.append(pose)
 
@@ -426,9 +484,10 @@ class RRRMode(RobustMode):
         else:
             group, self._candidates = self._candidates, []
         if len(group) < budget:
-            group.extend(self._recoverable(view, budget - len(group)))
+            group.extend(self._recoverable(view.estimate, budget - len(group)))
         if group:
-            leftover = self._inter(group, view, self.config["rrr.max_solves_per_update"] if bounded else math.inf)
+            self._prepare(group, view.estimate)
+            leftover = self._inter(group, view.estimate, self.config["rrr.max_solves_per_update"] if bounded else math.inf)
             self._candidates = leftover + self._candidates
         return self._selection(accepted_before)
 
@@ -440,14 +499,12 @@ class RRRMode(RobustMode):
         graph = self._chain(lo, hi, self._dead_reckoning[lo])
         for i in members:
             graph.add(self._lc_factor[i])
-        values = gtsam.Values()
-        for k in range(lo, hi + 1):
-            values.insert(pose_key(self._keyframes[k]), self._dead_reckoning[k])
-        result = self._solve(graph, values, self.config["rrr.intra_iterations"])
+        values = self._subset(self._dr_values, [(lo, hi)])
+        result, error = self._solve(graph, values, self.config["rrr.intra_iterations"])
         if result is None:
             self._kill(cluster)
             return
-        total = 2.0 * graph.error(result)
+        total = 2.0 * error
         edges = self._odometry_count() + len(members)  # RRR: every odometry edge + the cluster
         if total > chi2_quantile(self.quantile, self.dof * edges - 1):
             self._kill(cluster)
@@ -460,6 +517,10 @@ class RRRMode(RobustMode):
         if not cluster.good:
             self._kill(cluster)
             return
+        cluster.span = self._span(cluster.good)
+        cluster.links = gtsam.NonlinearFactorGraph()
+        for i in cluster.good:
+            cluster.links.add(self._lc_factor[i])
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
 
@@ -469,7 +530,7 @@ class RRRMode(RobustMode):
         for i in cluster.members:
             self._set(i, State.REJECTED)
 
-    def _recoverable(self, view: GraphView, limit: int) -> List[int]:
+    def _recoverable(self, estimate: gtsam.Values, limit: float) -> List[int]:
         """Rejected clusters worth a new joint test: the accepted set changed since their last one
         and the live estimate has come closer to them (their chi2 there fell by retest_ratio)."""
         out = []
@@ -479,28 +540,31 @@ class RRRMode(RobustMode):
                 break
             if c.state is not ClusterState.REJECTED or c.tested_version == self._version:
                 continue
-            chi2 = self._chi2_at(c.good, view.estimate)
+            chi2 = self._chi2_at(c.good, estimate)
             if chi2 is not None and chi2 < ratio * c.tested_chi2:
                 out.append(c.id)
             else:
                 c.tested_version = self._version  # not moved closer: wait for the next change
         return out
 
-    def _inter(self, group: List[int], view: GraphView, max_solves: float) -> List[int]:
-        """Joint test of ``group`` with the accepted clusters; drop the worst until it passes.
-
-        Returns the candidates left untested when the solve budget ran out (they wait)."""
-        candidates = list(group)
-        for cid in candidates:
+    def _prepare(self, group: List[int], estimate: gtsam.Values) -> None:
+        """Before a joint test: each candidate's chi2 at the estimate (for its later re-tests)."""
+        for cid in group:
             c = self.clusters[cid]
-            chi2 = self._chi2_at(c.good, view.estimate)
+            chi2 = self._chi2_at(c.good, estimate)
             c.tested_chi2 = chi2 if chi2 is not None else math.inf
+
+    def _inter(self, group: List[int], estimate: gtsam.Values, max_solves: float) -> List[int]:
+        """Joint test of ``group`` (prepared) with the accepted clusters; drop the worst until it
+        passes. Returns the candidates left untested when the solve budget ran out (they wait)."""
+        candidates = list(group)
         solves = 0
+        starts: Dict[tuple, tuple] = {}  # start values per set of pieces (the estimate is fixed here)
         while candidates:
             if solves >= max_solves:
                 return candidates
             solves += 1
-            result = self._joint(candidates, view)
+            result = self._joint(candidates, estimate, starts)
             if result.ok:
                 for cid in candidates:
                     self._accept(self.clusters[cid])
@@ -510,7 +574,7 @@ class RRRMode(RobustMode):
                 candidates.remove(worst)
                 self._reject(self.clusters[worst])
             else:
-                self._revoke(self.clusters[worst], view)
+                self._revoke(self.clusters[worst], estimate)
         return []
 
     def _worst(self, result: JointResult, candidates: List[int]) -> int:
@@ -534,37 +598,46 @@ class RRRMode(RobustMode):
                 return worst
         return max(candidates, key=index.__getitem__)
 
-    def _joint(self, candidates: List[int], view: GraphView) -> JointResult:
+    def _joint(self, candidates: List[int], estimate: gtsam.Values,
+               starts: Optional[Dict[tuple, tuple]] = None) -> JointResult:
         """Solve odometry + accepted + candidates on the graph pieces the candidates touch, from
-        the live estimate, and apply the joint tests there (``rrr.joint_test``, module doc)."""
+        the live estimate, and apply the joint tests there (``rrr.joint_test``, module doc).
+        ``starts`` caches the start values per set of pieces while ``estimate`` stays the same."""
         self.stats["joint_solves"] += 1
         ids = self._accepted + candidates
-        spans = [self._span(self.clusters[c].good) for c in ids]
+        spans = [self.clusters[c].span for c in ids]
         wanted = range(len(self._accepted), len(ids))
+        pieces = components(spans, wanted)
+        ranges = tuple((min(spans[i][0] for i in piece), max(spans[i][1] for i in piece)) for piece in pieces)
+        start = starts.get(ranges) if starts is not None else None
+        if start is None:
+            start = self._initial(ranges, estimate)
+            if starts is not None:
+                starts[ranges] = start
+        values, anchors = start
         graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
         involved: List[int] = []
         piece_of: Dict[int, int] = {}
-        for n, piece in enumerate(components(spans, wanted)):
-            lo = min(spans[i][0] for i in piece)
-            hi = max(spans[i][1] for i in piece)
-            anchor = self._initial(lo, hi, view.estimate, values)
-            graph.push_back(self._chain(lo, hi, anchor))
+        for n, (piece, (lo, hi)) in enumerate(zip(pieces, ranges)):
+            graph.push_back(self._chain(lo, hi, anchors[n], cache=True))
             for i in piece:
                 cid = ids[i]
                 involved.append(cid)
                 piece_of[cid] = n
-                for lc in self.clusters[cid].good:
-                    graph.add(self._lc_factor[lc])
-        result = self._solve(graph, values, self.config["rrr.joint_iterations"])
+                graph.push_back(self.clusters[cid].links)  # its good links, in order
+        result, error = self._solve(graph, values, self.config["rrr.joint_iterations"])
         if result is None:
             return JointResult({c: math.inf for c in involved}, {c: len(self.clusters[c].good) for c in involved},
                                {c: math.inf for c in involved}, piece_of, math.inf, False)
-        link_chi2 = {c: [2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good] for c in involved}
-        errors = {c: sum(v) for c, v in link_chi2.items()}
-        best_link = {c: min(v) for c, v in link_chi2.items()}
+        # a cluster's chi2 in one C++ sum (2 * sum e == sum 2 e exactly); per link only for the
+        # candidates, the only ones whose best link is tested
+        errors = {c: 2.0 * self.clusters[c].links.error(result) for c in involved}
+        best_link = {c: math.inf for c in involved}
+        for c in candidates:
+            if c in errors:
+                best_link[c] = min(2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good)
         links = {c: len(self.clusters[c].good) for c in involved}
-        total = 2.0 * graph.error(result)
+        total = 2.0 * error
         n_links = sum(links.values())
         all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
         ok = (sum(errors.values()) < self._set_bound(n_links)
@@ -599,12 +672,12 @@ class RRRMode(RobustMode):
         for i in cluster.good:
             self._set(i, State.REJECTED)
 
-    def _revoke(self, cluster: Cluster, view: GraphView) -> None:
+    def _revoke(self, cluster: Cluster, estimate: gtsam.Values) -> None:
         self.stats["revoked"] += 1
         self._accepted.remove(cluster.id)
         self._version += 1
         self._reject(cluster)
-        chi2 = self._chi2_at(cluster.good, view.estimate)
+        chi2 = self._chi2_at(cluster.good, estimate)
         cluster.tested_chi2 = chi2 if chi2 is not None else math.inf
 
     def _set(self, lc: int, state: State) -> None:
@@ -628,45 +701,91 @@ class RRRMode(RobustMode):
     def _span(self, members: Sequence[int]) -> Tuple[int, int]:
         return min(self._ends[i][0] for i in members), max(self._ends[i][1] for i in members)
 
-    def _chain(self, lo: int, hi: int, anchor: Pose) -> gtsam.NonlinearFactorGraph:
+    def _chain(self, lo: int, hi: int, anchor: Pose, cache: bool = False) -> gtsam.NonlinearFactorGraph:
         """The odometry between ordinals lo and hi, the pose at lo held at ``anchor`` (the gauge;
-        chi2 does not depend on it)."""
+        chi2 does not depend on it). ``cache``: keep the odometry part for the next call from the
+        same lo (a joint piece is solved again and again, and grows; factors are shared, not copied)."""
+        built, odometry = self._chains.get(lo, (lo, None)) if cache else (lo, None)
+        if odometry is None or built != hi:
+            previous = odometry if odometry is not None and built < hi else None
+            odometry = gtsam.NonlinearFactorGraph()
+            if previous is not None:  # the same span grown (new poses): extend a copy
+                odometry.push_back(previous)
+            else:
+                built = lo
+            for k in range(built + 1, hi + 1):
+                odometry.add(self._odometry[k])
+            if cache:
+                self._chains.pop(lo, None)
+                if len(self._chains) >= 8:
+                    self._chains.pop(next(iter(self._chains)))
+                self._chains[lo] = (hi, odometry)
         graph = gtsam.NonlinearFactorGraph()
-        for k in range(lo + 1, hi + 1):
-            graph.add(self._odometry[k])
-        key = pose_key(self._keyframes[lo])
+        graph.push_back(odometry)
+        key = self._keys[lo]
         noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
         graph.add(gtsam.PriorFactorPose2(key, anchor, noise) if self.dim == 2 else gtsam.PriorFactorPose3(key, anchor, noise))
         return graph
 
-    def _initial(self, lo: int, hi: int, estimate: gtsam.Values, values: gtsam.Values) -> Pose:
-        """Start values lo..hi from the live estimate (poses it does not have yet follow odometry);
-        returns the start value of the pose at lo."""
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
-        previous: Optional[Pose] = None
-        for k in range(lo, hi + 1):
-            key = pose_key(self._keyframes[k])
-            if estimate.exists(key):
-                pose = read(key)
-            elif previous is not None:
-                pose = previous.compose(self._dead_reckoning[k - 1].between(self._dead_reckoning[k]))
-            else:
-                pose = self._dead_reckoning[k]
-            values.insert(key, pose)
-            if previous is None:
-                first = pose
-            previous = pose
-        return first
+    def _subset(self, source: gtsam.Values, ranges: Sequence[Tuple[int, int]]) -> gtsam.Values:
+        """The poses of ordinals lo..hi (each range) that ``source`` holds: a copy with the other keys
+        erased when that is most of it (one C++ copy instead of a Python insert per pose)."""
+        wanted = sum(hi - lo + 1 for lo, hi in ranges)
+        if 8 * wanted >= source.size():
+            values = gtsam.Values(source)
+            outside, start = [], 0  # the keyframes between and around the ranges
+            for lo, hi in sorted(ranges):
+                outside.extend(self._keys[start:lo])
+                start = hi + 1
+            outside.extend(self._keys[start:])
+            for key in outside:
+                if values.exists(key):
+                    values.erase(key)
+            if values.size() != wanted:  # the source lacks some or has other keys: by set
+                keep = {key for lo, hi in ranges for key in self._keys[lo:hi + 1]}
+                for key in values.keys():
+                    if key not in keep:
+                        values.erase(key)
+            return values
+        values = gtsam.Values()
+        read = source.atPose2 if self.dim == 2 else source.atPose3
+        for lo, hi in ranges:
+            for key in self._keys[lo:hi + 1]:
+                if source.exists(key):
+                    values.insert(key, read(key))
+        return values
 
-    def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int) -> Optional[gtsam.Values]:
+    def _initial(self, ranges: Sequence[Tuple[int, int]], estimate: gtsam.Values) -> Tuple[gtsam.Values, List[Pose]]:
+        """Start values of the pieces (ordinal ranges lo..hi) from the live estimate (poses it does
+        not have yet follow odometry from the previous one); and each piece's start pose at lo."""
+        values = self._subset(estimate, ranges)
+        read = values.atPose2 if self.dim == 2 else values.atPose3
+        if values.size() < sum(hi - lo + 1 for lo, hi in ranges):
+            for lo, hi in ranges:
+                for k in range(lo, hi + 1):
+                    key = self._keys[k]
+                    if values.exists(key):
+                        continue
+                    if k > lo:
+                        pose = read(self._keys[k - 1]).compose(self._dead_reckoning[k - 1].between(self._dead_reckoning[k]))
+                    else:
+                        pose = self._dead_reckoning[k]
+                    values.insert(key, pose)
+        return values, [read(self._keys[lo]) for lo, _ in ranges]
+
+    def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               iterations: int) -> Tuple[Optional[gtsam.Values], float]:
+        """Gauss-Newton from ``values`` (not modified); the result and the graph's error there."""
         params = gtsam.GaussNewtonParams()
         params.setMaxIterations(iterations)
         params.setRelativeErrorTol(1e-4)
         try:
-            return gtsam.GaussNewtonOptimizer(graph, values, params).optimize()
+            optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
+            result = optimizer.optimize()
+            return result, optimizer.error()
         except RuntimeError as err:  # indeterminant system and the like: the test fails
             log.warning("rrr: solve failed: %s", err)
-            return None
+            return None, math.inf
 
     def _chi2_at(self, members: Sequence[int], estimate: gtsam.Values) -> Optional[float]:
         """Summed chi2 of loop closures at ``estimate`` (None when a pose is not in it yet)."""
