@@ -21,6 +21,7 @@ from ..datasets import synthetic
 from ..edges import EdgeKind, Pose
 from ..evaluation.metrics import precision_recall, rmse_xy
 from ..evaluation.plots import plot_paths
+from ..evaluation.sweep import PAPER_PARAMS
 from ..robust import MODES
 
 DEFAULT_MODES = [m for m in ("gauss", "sc", "mm", "dcs", "rrr") if m in MODES]
@@ -73,6 +74,11 @@ def score(mode: str, poses: Dict[int, Pose], decisions: Dict[int, bool], n_lc: i
             "false_accepted": len(false - rejected), "true_rejected": len(rejected - false)}
 
 
+def mode_params(world: str, mode: str) -> Dict[str, Any]:
+    """The paper's Table II for a synthetic world (RRR's odometry rate 0), as the sweeps use."""
+    return dict(PAPER_PARAMS.get((world, mode), {}))
+
+
 def run_live_modes(args: argparse.Namespace, out_dir: Path) -> Tuple[List[Dict[str, Any]], List[Panel], Any]:
     """Every mode through backend_node, fed the bag by play_bag."""
     from ..datasets.bag_source import read_bag
@@ -92,7 +98,7 @@ def run_live_modes(args: argparse.Namespace, out_dir: Path) -> Tuple[List[Dict[s
     logs = out_dir / "logs"
     for mode in args.modes:
         print(f"  {mode}: backend_node <- play_bag --as-fast-as-possible ...", end=" ", flush=True)
-        run = L.run_live(stream, mode, logs, bag=bag, timeout=args.timeout)
+        run = L.run_live(stream, mode, logs, params=mode_params(args.world, mode), bag=bag, timeout=args.timeout)
         rec = run.recording
         if not run.finished or not rec.paths:
             print(f"did not finish (see {logs}/node_{mode}.log)")
@@ -128,7 +134,7 @@ def run_offline_modes(args: argparse.Namespace) -> Tuple[List[Dict[str, Any]], L
     false = stream.false_loop_closure_ordinals
     rows, panels = [], []
     for mode in args.modes:
-        out = run_stream(stream, mode, BackendSettings(dim=world.dim))
+        out = run_stream(stream, mode, BackendSettings(dim=world.dim), mode_params(args.world, mode))
         decisions = {i: d.state is State.ACCEPTED for i, d in out.backend.decisions.items()}
         row = score(mode, out.poses, decisions, len(out.backend.loop_closures), false, world.ground_truth, False)
         row.update(updates=out.result.updates, latency_max_s=out.result.max_update_s, time_s=out.result.time_s)
