@@ -14,7 +14,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import gtsam
 import numpy as np
@@ -316,36 +316,38 @@ class Backend:
         refresh (MM's components at the new estimate)."""
         try:
             current = self.isam.getFactorsUnsafe()
-            graph = gtsam.NonlinearFactorGraph()
-            old_slots: List[int] = []
-            for slot in range(current.size()):
-                if current.exists(slot):
-                    graph.add(current.at(slot))
-                    old_slots.append(slot)
-            if not old_slots:
+            slots = [slot for slot in range(current.size()) if current.exists(slot)]
+            if not slots:
                 return False
-            values = gtsam.Values(self._estimate)
-            used = set(graph.keyVector())
-            for key in list(values.keys()):
-                if key not in used:
-                    values.erase(key)
-            isam = self._new_isam()
-            theta_ref = isam.getLinearizationPoint()
-            result = isam.update(graph, values)
-            estimate = isam.calculateEstimate()
-            if not self._estimate_is_sane(estimate, values):
+            rebuilt = self._rebuild({slot: current.at(slot) for slot in slots}, self._estimate, self._lc_factor_indices)
+            if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
         except Exception as err:  # keep the incremental solution
             self._fault(f"final relinearization failed, kept the incremental estimate: {_text(err)}")
             return False
-        moved = dict(zip(old_slots, (int(i) for i in result.getNewFactorsIndices())))
-        self.isam, self._theta_ref = isam, theta_ref
-        self._lc_factor_indices = {lc: [moved[s] for s in slots if s in moved]
-                                   for lc, slots in self._lc_factor_indices.items()}
-        self._estimate = estimate
+        self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
         self._refresh_mode()
         self._poses = None
         return True
+
+    def _rebuild(self, factors: Dict[int, Any], estimate: gtsam.Values, lc_factor_indices: Dict[int, List[int]]):
+        """A fresh iSAM2 over ``factors`` (old slot -> factor, in slot order) started at ``estimate``
+        (one batch relinearisation): (isam, its linearisation point, estimate, ``lc_factor_indices``
+        renumbered to the new slots). Shared by the final relinearisations and the rollback."""
+        graph = gtsam.NonlinearFactorGraph()
+        for slot in sorted(factors):
+            graph.add(factors[slot])
+        values = gtsam.Values(estimate)
+        used = set(graph.keyVector())
+        for key in list(values.keys()):
+            if key not in used:
+                values.erase(key)
+        isam = self._new_isam()
+        theta_ref = isam.getLinearizationPoint()
+        result = isam.update(graph, values)
+        moved = dict(zip(sorted(factors), (int(i) for i in result.getNewFactorsIndices())))
+        renumbered = {lc: [moved[s] for s in slots if s in moved] for lc, slots in lc_factor_indices.items()}
+        return isam, theta_ref, isam.calculateEstimate(), renumbered
 
     def run(self, edges) -> List[UpdateReport]:
         """Offline: submit every edge in order, update as groups complete, then flush."""
@@ -473,28 +475,16 @@ class Backend:
         """A new iSAM2 from the factors in the graph before the failed update (those it removed put
         back, those it added dropped) and the last good estimate; factor slots are renumbered."""
         current = self.isam.getFactorsUnsafe()
-        graph = gtsam.NonlinearFactorGraph()
-        old_slots: List[int] = []
+        factors: Dict[int, Any] = {}
         for slot in range(tx.size):
             factor = tx.removed.get(slot)
             if factor is None and slot < current.size() and current.exists(slot):
                 factor = current.at(slot)
             if factor is not None:
-                graph.add(factor)
-                old_slots.append(slot)
-        values = gtsam.Values(tx.estimate)
-        used = set(graph.keyVector())
-        for key in list(values.keys()):
-            if key not in used:
-                values.erase(key)
-        self.isam = self._new_isam()
-        self._theta_ref = self.isam.getLinearizationPoint()
-        result = self.isam.update(graph, values)
-        moved = dict(zip(old_slots, (int(i) for i in result.getNewFactorsIndices())))
-        self._lc_factor_indices = {lc: [moved[s] for s in slots if s in moved]
-                                   for lc, slots in tx.lc_factor_indices.items()}
+                factors[slot] = factor
+        self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = self._rebuild(
+            factors, tx.estimate, tx.lc_factor_indices)
         self._in_graph = set(tx.in_graph)
-        self._estimate = self.isam.calculateEstimate()
         self._poses = None
 
     def _estimate_is_sane(self, estimate: gtsam.Values, new_values: gtsam.Values) -> bool:
