@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 from .edges import Edge, EdgeKind
 from .graph import Backend, EdgeRejected, UpdateReport
@@ -38,6 +38,14 @@ class LiveSettings:
     reorder_window: float = 0.2  # s
     flush_timeout: float = 1.0  # s
     hold_timeout: float = 10.0  # s, not counting time spent in updates
+
+
+class Held(NamedTuple):
+    """A loop closure waiting for its keyframe: when it arrived, and the update time spent by then."""
+
+    edge: Edge
+    arrival: float
+    busy: float
 
 
 @dataclass
@@ -74,7 +82,7 @@ class LiveGraph:
         self.order: List[int] = []  # keyframe ids in creation order
         self._max_id: Optional[int] = None
         self._group_started: Dict[int, Tuple[float, float]] = {}  # group -> (arrival of its first keyframe, _busy then)
-        self._held: List[Tuple[Edge, float, float]] = []  # (edge, arrival, _busy then)
+        self._held: List[Held] = []
         self._next_group = 0
         self._lc_watermark = float("-inf")  # newest stamp of a loop closure received (queued or held)
         self._odom_watermark = float("-inf")  # newest stamp of a keyframe odometry continued from
@@ -89,7 +97,7 @@ class LiveGraph:
         if edge.kind is EdgeKind.ODOMETRY:
             return self._offer_odometry(edge, now)
         if self._is_future(edge):
-            self._held.append((edge, now, self._busy))
+            self._held.append(Held(edge, now, self._busy))
             self._lc_watermark = max(self._lc_watermark, edge.stamp)
             return []
         refusal = self._submit(edge)
@@ -107,7 +115,7 @@ class LiveGraph:
         for _, keyframe in created:
             self._created(keyframe, now)
         refusals = self._release()
-        refusals += self._expire(lambda e, _t, _b: e.stamp < self._odom_watermark)
+        refusals += self._expire(lambda h: h.edge.stamp < self._odom_watermark)
         return refusals
 
     def _created(self, keyframe: int, now: float) -> None:
@@ -132,19 +140,19 @@ class LiveGraph:
     def _release(self) -> List[Refusal]:
         """Submit held loop closures whose keyframes now exist, in arrival order."""
         known = self.backend.keyframe_ordinal
-        ready = [h for h in self._held if h[0].source in known and h[0].target in known]
+        ready = [h for h in self._held if h.edge.source in known and h.edge.target in known]
         if not ready:
             return []
-        self._held = [h for h in self._held if not (h[0].source in known and h[0].target in known)]
-        return [r for r in (self._submit(h[0]) for h in ready) if r is not None]
+        self._held = [h for h in self._held if not (h.edge.source in known and h.edge.target in known)]
+        return [r for r in (self._submit(h.edge) for h in ready) if r is not None]
 
-    def _expire(self, stale: Callable[[Edge, float, float], bool]) -> List[Refusal]:
+    def _expire(self, stale: Callable[[Held], bool]) -> List[Refusal]:
         """Give up on held loop closures: submitting them now gets their refusal."""
-        gone = [h for h in self._held if stale(*h)]
+        gone = [h for h in self._held if stale(h)]
         if not gone:
             return []
-        self._held = [h for h in self._held if not stale(*h)]
-        return [r for r in (self._submit(h[0]) for h in gone) if r is not None]
+        self._held = [h for h in self._held if not stale(h)]
+        return [r for r in (self._submit(h.edge) for h in gone) if r is not None]
 
     # ------------------------------------------------------------ policy
     def group_of_ordinal(self, ordinal: int) -> int:
@@ -163,18 +171,21 @@ class LiveGraph:
                 return True
         return self._open_time(now) >= self.settings.reorder_window
 
-    def _open_time(self, now: float) -> float:
-        """How long the next group has been complete, without the time spent in updates since."""
-        started, busy = self._group_started.get(self._next_group + 1, (now, self._busy))
-        return (now - started) - (self._busy - busy)
+    def _waited(self, since: float, busy_then: float, now: float) -> float:
+        """Time from ``since`` to ``now`` without the time spent in updates in between."""
+        return (now - since) - (self._busy - busy_then)
 
-    def _hold_expires(self, held_at: float, busy_then: float) -> float:
-        """A held loop closure waits ``hold_timeout`` after its arrival, not counting updates since."""
-        return held_at + self.settings.hold_timeout + (self._busy - busy_then)
+    def _open_time(self, now: float) -> float:
+        """How long the next group has been complete (update time not counted)."""
+        return self._waited(*self._group_started.get(self._next_group + 1, (now, self._busy)), now)
+
+    def _hold_expires(self, held: Held) -> float:
+        """When ``held`` has waited ``hold_timeout`` after its arrival (update time not counted)."""
+        return held.arrival + self.settings.hold_timeout + (self._busy - held.busy)
 
     def _held_expired(self, now: float) -> bool:
         """The first held edge is the oldest, so it expires first."""
-        return bool(self._held) and now >= self._hold_expires(*self._held[0][1:])
+        return bool(self._held) and now >= self._hold_expires(self._held[0])
 
     def _idle(self, now: float) -> bool:
         return now - self._quiet_since(self._last_arrival) >= self.settings.flush_timeout
@@ -194,7 +205,7 @@ class LiveGraph:
         times = []
         w = self.settings.reorder_window
         if self._held:
-            times.append(self._hold_expires(*self._held[0][1:]))
+            times.append(self._hold_expires(self._held[0]))
         if self.backend.complete_groups():
             times.append(now + max(0.0, w - self._open_time(now)))
         if self.backend.pending() or self._held:
@@ -208,7 +219,7 @@ class LiveGraph:
         if action is None:
             return result
         if action == "expire":
-            result.refusals = self._expire(lambda e, t, b: now >= self._hold_expires(t, b))
+            result.refusals = self._expire(lambda h: now >= self._hold_expires(h))
             return result
         began = self._clock()
         try:
@@ -216,7 +227,7 @@ class LiveGraph:
                 report = self.backend.step()
                 result.reports = [report] if report is not None else []
             else:
-                result.refusals = self._expire(lambda e, t, b: True)
+                result.refusals = self._expire(lambda h: True)
                 result.reports = self.backend.flush()
         except Exception as err:  # the node must keep running; counted as solver_error
             result.error = f"{type(err).__name__}: {err}"
