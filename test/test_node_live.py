@@ -25,6 +25,7 @@ from robust_backend.datasets.stream import robot_stream  # noqa: E402
 from robust_backend.edges import EdgeKind  # noqa: E402
 from robust_backend.evaluation.metrics import rmse_xy  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.evaluation.sources import as_received  # noqa: E402
 from robust_backend.graph import BackendSettings  # noqa: E402
 from robust_backend.robust import MODES, State  # noqa: E402
 
@@ -73,17 +74,6 @@ def run_live(stream, mode: str, tmp_path: Path, messages=None, params: Optional[
 
 def _offline(stream, mode: str):
     return run_stream(stream, mode, BackendSettings())
-
-
-def _as_decoded(stream, messages):
-    """``stream`` with its edges as the node decodes ``messages`` (the quaternion round trip changes
-    the last bits, which the final relinearizations at flush can carry to ~1e-5 m)."""
-    import dataclasses
-
-    from msg_adapters.edges import odometry_to_edge
-
-    edges = [odometry_to_edge(m, 2, EdgeKind.LOOP_CLOSURE if is_lc else EdgeKind.ODOMETRY) for is_lc, m in messages]
-    return dataclasses.replace(stream, edges=edges)
 
 
 @pytest.mark.parametrize("mode", sorted(MODES))
@@ -165,7 +155,7 @@ def test_malformed_edges_are_refused_once_and_change_nothing(tmp_path):
     odo_msg = clean[first_lc - 1][1]
     bad = _bad_messages(types, lc_msg, odo_msg)
     messages = clean[:first_lc + 1] + [(reason != "bad_quaternion", m) for reason, m in bad] + clean[first_lc + 1:]
-    offline = _offline(_as_decoded(stream, clean), "gauss")
+    offline = _offline(as_received(stream), "gauss")  # the edges as the node decodes them
 
     def save(ros):
         return _call_trigger(ros, "/backend_node/save")

@@ -22,6 +22,7 @@ from robust_backend.robust import MODES, State, make_mode
 from robust_backend.robust.base import aux_key, pose_key
 from robust_backend.robust.base import Selection
 from robust_backend.robust.gauss import GaussMode
+from square_world import square_laps
 
 INFO = np.diag([100.0, 100.0, 400.0])
 # positive definite (passes validation) but so close to singular that iSAM2 finds the system
@@ -31,10 +32,8 @@ NEAR_SINGULAR = np.array([[1.0, 1.0 - 1e-15, 0.0], [1.0 - 1e-15, 1.0, 0.0], [0.0
 
 def square(laps: int = 2, side: int = 5) -> tuple[List[Edge], List[Edge]]:
     """Odometry around a square and one loop closure per revisit (exact, so every mode keeps them)."""
-    truth = [gtsam.Pose2()]
     n = laps * 4 * side
-    for k in range(1, n + 1):
-        truth.append(truth[-1].compose(gtsam.Pose2(1.0, 0.0, math.pi / 2 if k % side == 0 else 0.0)))
+    truth = square_laps(n + 1, side)
     odometry, loops = [], []
     for k in range(n):
         odometry.append(Edge(k, k + 1, truth[k].between(truth[k + 1]), INFO, EdgeKind.ODOMETRY, float(k + 1)))
