@@ -17,27 +17,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Dict, List
-
-import numpy as np
 
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
 from robust_backend.edges import tangent_dim
 from robust_backend.evaluation.consistency import outlier_chi2
+from robust_backend.robust.mm import DEFAULTS as MM_DEFAULTS, inlier_chi2_bound
 from robust_backend.robust.rrr import chi2_quantile
-
-
-def mm_switch_chi2(dof: int, scale: float = 1e-12, weight: float = 0.01) -> float:
-    """chi2 above which MM's null component (information x scale, weight w) is the likelier one."""
-    return 2.0 * (math.log((1.0 - weight) / weight) - 0.5 * dof * math.log(scale))
-
-
-def mm_switch_chi2(dof: int, scale: float = 1e-12, weight: float = 0.01) -> float:
-    """chi2 above which MM's null component (information x scale, weight w) is the likelier one."""
-    return 2.0 * (math.log((1.0 - weight) / weight) - 0.5 * dof * math.log(scale))
 
 
 def main(argv=None) -> int:
@@ -54,15 +42,17 @@ def main(argv=None) -> int:
         print(f"{args.dataset} has no ground truth", file=sys.stderr)
         return 2
     dof = tangent_dim(base.dim)
-    bound, mm_bound = chi2_quantile(0.95, dof), mm_switch_chi2(dof)
+    bound = chi2_quantile(0.95, dof)
+    mm_bound = inlier_chi2_bound(MM_DEFAULTS["mm.weight"], MM_DEFAULTS["mm.scale"], dof)  # what MM itself uses
     trials: List[Dict[str, object]] = []
     for policy in args.policies:
         for count in args.outliers:
             for seed in args.seeds:
                 chi2 = outlier_chi2(inject(base, count, policy, perfect=not args.no_perfect, seed=seed))
-                trials.append({"policy": policy, "outliers": count, "seed": seed,
-                               "within_95": int((chi2 < bound).sum()), "within_mm_switch": int((chi2 < mm_bound).sum()),
-                               "best_recall": round(1.0 - float((chi2 < bound).sum()) / count, 4)})
+                within = int((chi2 < bound).sum())
+                trials.append({"policy": policy, "outliers": count, "seed": seed, "within_95": within,
+                               "within_mm_switch": int((chi2 < mm_bound).sum()),
+                               "best_recall": round(1.0 - within / count, 4) if count else None})
     print(json.dumps({"dataset": args.dataset, "perfect": not args.no_perfect, "dof": dof, "chi2_95": round(bound, 3),
                       "mm_switch_chi2": round(mm_bound, 3), "trials": trials}, indent=1))
     return 0
