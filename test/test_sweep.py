@@ -242,6 +242,10 @@ def test_report_tables_and_plots(pool_results, tmp_path):
     assert "| synthetic_grid | dcs | 2 |" in t4 and "99.69 | 99.54" in t4
     # the ceiling column: the oracle recall of the same draws, recomputed here from the generator
     noisy = [r for r in grid if r["outliers"] > 0]
+    for r in noisy:  # counted when the trial ran: the same as drawing its outliers again
+        drawn = inject(synthetic.generate("synthetic_grid", seed=0), r["outliers"], r["policy"],
+                       group_size=r["group_size"] or sweep.GROUP_SIZE, perfect=r["perfect"], seed=r["seed"])
+        assert r["consistent_outliers"] == consistency.consistent_outliers(drawn)
     want = 100.0 * sum(consistency.recall_ceiling(r) for r in noisy) / len(noisy)
     dcs4 = next(line for line in t4.splitlines() if line.startswith("| synthetic_grid | dcs"))
     assert float(dcs4.strip("|").split("|")[5]) == pytest.approx(want, abs=0.006)

@@ -60,7 +60,9 @@ def recall_ceiling(record: Mapping[str, Any], data_dir: Optional[str] = None) ->
 
     if int(record.get("outliers", 0)) <= 0:
         return float("nan")
-    try:
+    if record.get("consistent_outliers") is not None:  # counted when the trial ran (sweep.run_trial)
+        return 1.0 - int(record["consistent_outliers"]) / int(record["outliers"])
+    try:  # an older record: draw its outliers again
         return _ceiling(str(record["dataset"]), int(record["outliers"]), str(record.get("policy") or "random"),
                         int(record.get("group_size") or GROUP_SIZE), bool(record.get("perfect", True)),
                         int(record.get("seed", 0)), data_dir)

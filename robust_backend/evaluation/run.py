@@ -51,6 +51,7 @@ class TrialOutput:
     result: TrialResult
     poses: Dict[int, Pose]
     backend: Backend
+    accepted: Dict[int, bool]  # per stream loop-closure ordinal (one the backend refused: False)
 
 
 def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Mapping[str, Any] | None = None,
@@ -93,7 +94,6 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         if decision.state is State.ACCEPTED:
             accepted.add(k)
     rejected = set(weights) - accepted
-    decisions = weights
     if mode in CONTINUOUS_WEIGHT_MODES:
         scores = max_f_scores(weights, false)
     else:
@@ -103,9 +103,9 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
     result = TrialResult(
         dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),
         policy=label.pop("policy", ""), seed=label.pop("seed", 0), poses=len(poses),
-        loop_closures=len(decisions), rmse_m=rmse, precision=scores.precision, recall=scores.recall,
+        loop_closures=len(weights), rmse_m=rmse, precision=scores.precision, recall=scores.recall,
         accepted=len(accepted), rejected=len(rejected), time_s=elapsed,
         false_accepted=len(accepted & false), true_rejected=len(rejected - false),
         updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
-    return TrialOutput(result, poses, backend)
+    return TrialOutput(result, poses, backend, {k: k in accepted for k in weights})

@@ -360,6 +360,10 @@ def run_trial(spec: TrialSpec) -> Dict[str, Any]:
     record = out.result.to_dict()
     record.update(dataset=k.dataset, policy=k.policy, seed=k.seed, group_size=k.group_size, perfect=k.perfect,
                   settings=dict(k.settings), key=k.id)
+    if k.outliers > 0 and dataset.ground_truth:  # for Table IV's recall ceiling (consistency.py)
+        from .consistency import consistent_outliers
+
+        record["consistent_outliers"] = consistent_outliers(dataset)
     if spec.keep_poses:
         record["_poses"] = trajectory_arrays(out.poses, trial.ground_truth, trial.align)
     return record

@@ -125,22 +125,21 @@ def run_offline_modes(args: argparse.Namespace) -> Tuple[List[Dict[str, Any]], L
     from ..datasets.stream import robot_stream
     from ..evaluation.run import run_stream
     from ..graph import BackendSettings
-    from ..robust import State
 
     world = inject(synthetic.generate(args.world, seed=0), args.outliers, policy=args.policy, seed=args.seed)
     stream = robot_stream(world)
     print(f"{args.world}: {world.num_poses} poses, {len(world.loop_closures)} loop closures "
           f"({args.outliers} false, policy {args.policy}, seed {args.seed}); offline", flush=True)
     false = stream.false_loop_closure_ordinals
+    closures = [(e.source, e.target) for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
     rows, panels = [], []
     for mode in args.modes:
         out = run_stream(stream, mode, BackendSettings(dim=world.dim), mode_params(args.world, mode))
-        decisions = {i: d.state is State.ACCEPTED for i, d in out.backend.decisions.items()}
-        row = score(mode, out.poses, decisions, len(out.backend.loop_closures), false, world.ground_truth, False)
+        decisions = out.accepted  # by stream ordinal, as the live path and `false` count them
+        row = score(mode, out.poses, decisions, len(closures), false, world.ground_truth, False)
         row.update(updates=out.result.updates, latency_max_s=out.result.max_update_s, time_s=out.result.time_s)
         rows.append(row)
-        drawn = [(lc.edge.source, lc.edge.target, decisions[i]) for i, lc in out.backend.loop_closures.items()
-                 if i in decisions]
+        drawn = [(i, j, decisions[n]) for n, (i, j) in enumerate(closures)]
         panels.append((f"{mode}: RMSE {row['rmse_m']:.2f} m, {row['rejected']} rejected", out.poses, drawn))
         print(f"  {mode}: RMSE {row['rmse_m']:.3f} m, {out.result.time_s:.1f} s", flush=True)
     return rows, panels, world.ground_truth
