@@ -26,20 +26,17 @@ import tempfile
 from typing import Dict, List
 
 from robust_backend.datasets.catalogue import BICOCCA_VARIANTS
+from robust_backend.evaluation.sweep import PAPER_PARAMS
 from robust_backend.tools import evaluate
 
-#: Table II of the paper, per dataset family.
-TABLE_II = {
-    "real": ["rrr.odometry_rate=5", "rrr.place_recognition_rate=1"],
-    "synthetic": ["rrr.odometry_rate=0", "rrr.place_recognition_rate=1"],
-}
-
-
-def trial(dataset: str, family: str, extra: List[str], records: str) -> Dict:
+def trial(dataset: str, extra: List[str], records: str) -> Dict:
+    """One evaluate run of RRR with the paper's Table II (sweep.PAPER_PARAMS: odometry rate 0 on
+    the synthetic sets, the mode's defaults 5 / 1 elsewhere) plus ``extra``."""
     name = dataset.replace("/", "_")
     path = os.path.join(records, f"rrr_{name}.json")
     argv = ["--dataset", dataset, "--mode", "rrr", "--quiet", "--json", path]
-    for p in TABLE_II[family] + extra:
+    table_ii = [f"{k}={v}" for k, v in PAPER_PARAMS.get((dataset, "rrr"), {}).items()]
+    for p in table_ii + extra:
         argv += ["--param", p]
     stdout = sys.stdout
     sys.stdout = sys.stderr  # evaluate prints its table; keep stdout for the JSON
@@ -64,17 +61,17 @@ def main(argv=None) -> int:
 
     todo = []
     if "bovisa" in args.sets:
-        todo += [("bovisa04", "real"), ("bovisa06", "real")]
+        todo += ["bovisa04", "bovisa06"]
     if "bicocca" in args.sets:
-        todo += [(f"bicocca/{v}", "real") for v in args.bicocca]
+        todo += [f"bicocca/{v}" for v in args.bicocca]
     if "ring" in args.sets:
-        todo.append(("ring", "synthetic"))
+        todo.append("ring")
     if "ringcity" in args.sets:
-        todo.append(("ringcity", "synthetic"))
+        todo.append("ringcity")
 
     trials: Dict[str, Dict] = {}
-    for dataset, family in todo:
-        r = trial(dataset, family, args.param, records)
+    for dataset in todo:
+        r = trial(dataset, args.param, records)
         trials[dataset] = {k: r[k] for k in ("rmse_m", "accepted", "rejected", "loop_closures", "true_rejected",
                                              "time_s", "max_update_s", "updates", "params")}
         print(f"{dataset}: RMSE {r['rmse_m']:.3f} m, accepted {r['accepted']}/{r['loop_closures']}, "

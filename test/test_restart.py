@@ -153,14 +153,6 @@ def _wait_for_file(path: Path, min_edges: int, timeout: float) -> dict:
     raise AssertionError(f"{path} never held {min_edges} edges")
 
 
-def _done(n_keyframes: int, n_lc: int):
-    def check(rec) -> bool:
-        d = rec.diagnostics or {}
-        return (bool(rec.paths) and len(rec.paths[-1][1].poses) == n_keyframes and d.get("queue_length") == "0"
-                and d.get("keyframes") == str(n_keyframes) and d.get("loop_closures") == str(n_lc))
-    return check
-
-
 def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path):
     if H.executable("backend_node") is None:
         pytest.skip("backend_node not installed")
@@ -171,8 +163,8 @@ def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path):
     order = H.keyframe_order(stream)
     n_lc = sum(1 for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE)
     state = tmp_path / "state" / "graph.json"
-    # reorder_window 3 s: a loop closure that arrives before its keyframe's odometry is held that long
-    # (the default 0.2 s expires some when the machine is loaded and one topic stalls; see issue 8 notes)
+    # reorder_window 3 s: a complete group waits that long for loop closures still in flight, so a
+    # topic stall on a loaded machine does not fold a group early (held loop closures wait hold_timeout)
     params = {"mode": mode, **FAST, "reorder_window": 3.0, "persist_path": str(state), "persist_period": 0.2}
 
     # run 1: 70 % of the stream, SIGKILL once at least 35 % is persisted
@@ -207,7 +199,7 @@ def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path):
         ros.publishers(len(messages))
         ros.wait_for_node(timeout=60.0)
         ros.publish(messages[resend_from:])
-        finished = ros.wait_until(_done(len(order), n_lc), 120.0)
+        finished = ros.wait_until(H.done(len(order), n_lc), 120.0)
         rec = ros.snapshot()
     finally:
         ros.close()
