@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import subprocess
 import sys
 import tempfile
 import threading
@@ -30,14 +29,10 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-try:
-    from robust_backend.tools import live_run as H
-except ImportError:  # older checkouts: the test helpers
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
-    import live_harness as H  # type: ignore[no-redef]
+from robust_backend.tools import live_run as H
 
 from robust_backend import persist
-from robust_backend.datasets.catalogue import load
+from robust_backend.evaluation.sources import load_dataset
 from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import EdgeKind
@@ -102,12 +97,7 @@ def main(argv=None) -> int:
 
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="soak_"))
     workdir.mkdir(parents=True, exist_ok=True)
-    if args.dataset.startswith("synthetic_"):  # the project's own worlds (a quick check without the data)
-        from robust_backend.datasets import synthetic
-
-        dataset = synthetic.generate(args.dataset)
-    else:
-        dataset = load(args.dataset)
+    dataset = load_dataset(args.dataset)  # a catalogue name, or a synthetic world for a quick check
     if args.outliers:
         dataset = inject(dataset, args.outliers, args.policy, seed=args.seed)
     stream = robot_stream(dataset)
@@ -117,16 +107,11 @@ def main(argv=None) -> int:
     state = workdir / "soak_state.json"
 
     domain = H.private_domain()
-    exe = H.executable("backend_node")
     params = {"mode": args.mode, "update_every": args.update_every, "flush_timeout": 2.0,
               "diagnostics_period": 0.5, "publish_period": 5.0, "persist_path": str(state), "persist_period": 86400.0}
-    cmd = [exe, "--ros-args"] + (["--params-file", str(H.CONFIG)] if H.CONFIG else [])
-    for k, v in params.items():
-        cmd += ["-p", f"{k}:={H._param_text(v)}"]
-    cmd += ["--log-level", "backend_node:=debug"]
     log_path = workdir / "node.log"
-    log = open(log_path, "w")
-    proc = subprocess.Popen(cmd, env=H.ros_env(domain), stdout=log, stderr=subprocess.STDOUT, cwd=str(workdir))
+    node = H.NodeProcess(domain, params, log_path, ros_args=["--log-level", "backend_node:=debug"], cwd=workdir)
+    proc = node.proc
     ros = H.Ros(domain)
     samples: List[Dict[str, float]] = []
     stop = threading.Event()
@@ -170,14 +155,7 @@ def main(argv=None) -> int:
     finally:
         stop.set()
         ros.close()
-        if proc.poll() is None:
-            proc.send_signal(2)
-            try:
-                proc.wait(120)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
+        node.stop(timeout=120.0)
 
     text = log_path.read_text()
     updates = [float(m.group(5)) for m in UPDATE_LINE.finditer(text)]

@@ -59,17 +59,19 @@ class NodeProcess:
     """backend_node in a subprocess; its stdout+stderr go to a log file."""
 
     def __init__(self, domain: int, params: Dict[str, Any], log_path: Path,
-                 params_file: Optional[Path] = CONFIG) -> None:
+                 params_file: Optional[Path] = CONFIG, ros_args: Sequence[str] = (),
+                 cwd: Optional[Path] = None) -> None:
         exe = executable("backend_node")
         if exe is None:
             raise RuntimeError("backend_node is not installed: pip install -e . --no-deps")
         args = [exe, "--ros-args"] + (["--params-file", str(params_file)] if params_file else [])
         for key, value in params.items():
             args += ["-p", f"{key}:={_param_text(value)}"]
+        args += list(ros_args)  # e.g. ["--log-level", "backend_node:=debug"]
         self.log_path = log_path
         self._log = open(log_path, "w")
         self.proc = subprocess.Popen(args, env=ros_env(domain), stdout=self._log, stderr=subprocess.STDOUT,
-                                     cwd=tempfile.gettempdir())
+                                     cwd=str(cwd or tempfile.gettempdir()))
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
         if self.proc.poll() is None:
