@@ -39,8 +39,10 @@
       relinearize_skip: 1
       # [ro] extra iSAM2 iterations after an update that added or removed loop closures; [0, 100]
       extra_iterations: 2
-      # [ro] full relinearisations (batch Gauss-Newton steps over the whole graph) when the queue is flushed (end of stream, idle) and the graph changed: iSAM2's threshold leaves the robust modes' many small moves unconverged (0 = off); [0, 100]
-      final_relinearizations: 2
+      # [ro] at most this many full relinearisations (batch Gauss-Newton steps over the whole graph) when the queue is flushed (end of stream, idle) and the graph changed: iSAM2's threshold leaves the robust modes' many small moves unconverged (0 = off); [0, 1000]
+      final_relinearizations: 50
+      # [ro] m; the final relinearisations stop when no keyframe moved more than this in a pass; [0.0, 100.0]
+      final_tolerance: 0.001
     markers:
       # m; width of the loop-closure lines; [0.0, 100.0]
       line_width: 0.05

@@ -78,12 +78,16 @@ class BackendSettings:
     relinearize_skip: int = 1
     extra_iterations: int = 2  # extra iSAM2 iterations after an update that changed loop closures
     # Full relinearisations at flush (end of a stream, live idle), when the graph changed since the
-    # last one: every factor is relinearised at the current estimate (one batch Gauss-Newton step,
-    # as a fresh iSAM2 over the same factors). iSAM2 leaves a variable at its old linearisation
-    # point until its delta passes relinearize_threshold, and the many small moves the robust
-    # modes make (SC's switches, the poses they release) never do: Manhattan + 1000 random
-    # outliers, SC 1.97 m incremental -> 1.17 m after one such step (the batch optimum 1.16 m).
-    final_relinearizations: int = 2
+    # last ones: every factor is relinearised at the current estimate (one batch Gauss-Newton step,
+    # as a fresh iSAM2 over the same factors), until no keyframe moves more than final_tolerance
+    # (m) in a pass, at most final_relinearizations passes. iSAM2 leaves a variable at its old
+    # linearisation point until its delta passes relinearize_threshold, and the many small moves
+    # the robust modes make (SC's switches, the poses they release) never do: Manhattan + 1000
+    # random outliers, SC 1.97 m incremental -> 1.17 m after one such step (the batch optimum
+    # 1.16 m). Most streams settle in 3-5 passes; an estimate the outliers bent far (Manhattan
+    # group 1000 seed 2, SC: 76 m incremental) takes ~17, wandering first (README, "Defaults").
+    final_relinearizations: int = 50
+    final_tolerance: float = 1e-3
     prior_sigma: float = 1e-4  # the first keyframe is anchored at the origin
     max_refresh_rounds: int = 5  # for modes that swap factors after an update (MM)
 
@@ -150,6 +154,7 @@ class Backend:
         self.faults: List[str] = []  # one line per solver fault (rolled back), newest last
         self._tx: Optional[_Transaction] = None
         self._relinearized_at = 0  # self.updates at the last final relinearization
+        self.final_passes = 0  # full relinearisations the last flush ran (diagnostics)
 
     def _new_isam(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -290,17 +295,24 @@ class Backend:
         return reports
 
     def _final_relinearization(self) -> List[UpdateReport]:
-        """``final_relinearizations`` full relinearisations (see BackendSettings), only when the
-        graph changed since the last ones; a report (no new group) when decisions changed."""
+        """Full relinearisations until converged (see BackendSettings), only when the graph changed
+        since the last ones; a report (no new group) when decisions changed."""
         if self.updates == self._relinearized_at or not self.settings.final_relinearizations:
             return []
         start = time.perf_counter()
         faults = len(self.faults)
         done = 0
+        before = self._translations()
         for _ in range(self.settings.final_relinearizations):
             if not self._relinearize_all():
                 break
             done += 1
+            after = self._translations()
+            moved = _largest_move(before, after)
+            before = after
+            if moved <= self.settings.final_tolerance:
+                break
+        self.final_passes = done
         self._relinearized_at = self.updates
         if not done:
             return []
@@ -309,6 +321,10 @@ class Backend:
             return []
         return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
                              self._faults_since(faults))]
+
+    def _translations(self) -> Dict[int, np.ndarray]:
+        """Every keyframe's position (x, y[, z]): what the convergence test of the final passes watches."""
+        return {k: np.asarray(p.translation(), dtype=float) for k, p in self.poses().items()}
 
     def _relinearize_all(self) -> bool:
         """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
@@ -683,3 +699,13 @@ def _text(err: BaseException) -> str:
     if len(text) > 160:
         text = text[:157] + "..."
     return f"{type(err).__name__}: {text}"
+
+
+def _largest_move(before: Dict[int, np.ndarray], after: Dict[int, np.ndarray]) -> float:
+    """The largest distance a keyframe moved between two estimates (keyframes in both)."""
+    common = [k for k in after if k in before]
+    if not common:
+        return 0.0
+    a = np.array([after[k] for k in common])
+    b = np.array([before[k] for k in common])
+    return float(np.max(np.linalg.norm(a - b, axis=1)))

@@ -85,9 +85,12 @@ def node_parameters() -> List[ParamSpec]:
                   "extra iSAM2 iterations after an update that added or removed loop closures", 0, 100,
                   read_only=True),
         ParamSpec("isam2.final_relinearizations", d.final_relinearizations,
-                  "full relinearisations (batch Gauss-Newton steps over the whole graph) when the queue is "
-                  "flushed (end of stream, idle) and the graph changed: iSAM2's threshold leaves the robust "
-                  "modes' many small moves unconverged (0 = off)", 0, 100, read_only=True),
+                  "at most this many full relinearisations (batch Gauss-Newton steps over the whole graph) "
+                  "when the queue is flushed (end of stream, idle) and the graph changed: iSAM2's threshold "
+                  "leaves the robust modes' many small moves unconverged (0 = off)", 0, 1000, read_only=True),
+        ParamSpec("isam2.final_tolerance", d.final_tolerance,
+                  "m; the final relinearisations stop when no keyframe moved more than this in a pass",
+                  0.0, 100.0, read_only=True),
         ParamSpec("qos_depth", 10000, "keep-last depth of the two input subscriptions", 1, 1000000, read_only=True),
         ParamSpec("publish_period", 0.5, "s; minimum time between path/markers messages (0 = every update; "
                   "always published after an idle flush)", 0.0, 3600.0),
@@ -139,7 +142,8 @@ def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
                            relinearize_skip=int(values["isam2.relinearize_skip"]),
                            extra_iterations=int(values["isam2.extra_iterations"]),
                            final_relinearizations=int(values.get("isam2.final_relinearizations",
-                                                                 BackendSettings.final_relinearizations)))
+                                                                 BackendSettings.final_relinearizations)),
+                           final_tolerance=float(values.get("isam2.final_tolerance", BackendSettings.final_tolerance)))
 
 
 def mode_params(values: Mapping[str, Any]) -> Dict[str, Any]:

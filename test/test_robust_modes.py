@@ -168,7 +168,7 @@ def test_flush_leaves_a_converged_estimate(mode):
     every variable that moved less than the relinearisation threshold at its old linearisation
     point; with a threshold as coarse as 0.5 and no final relinearisation, SC is measurably off."""
     poses = {}
-    for final in (2, 0):
+    for final in (BackendSettings.final_relinearizations, 0):
         ds = square_dataset(2)
         backend = Backend(make_mode(mode, 2), BackendSettings(dim=2, update_every=4, relinearize_threshold=0.5,
                                                               final_relinearizations=final))
@@ -179,11 +179,12 @@ def test_flush_leaves_a_converged_estimate(mode):
         poses[final] = (moved, before, after)
         if final:
             assert moved < 1e-3, (mode, moved)
+            assert 1 <= backend.final_passes < final  # stopped at final_tolerance, not at the cap
             assert before - after <= 1e-3 * max(before, 1.0)
             isam = backend.isam
             assert backend.flush() == [] and backend.isam is isam  # nothing changed: no new pass
     if mode == "sc":
-        assert poses[0][0] > 10 * max(poses[2][0], 1e-4), poses  # the test can tell the difference
+        assert poses[0][0] > 10 * max(poses[BackendSettings.final_relinearizations][0], 1e-4), poses  # the test can tell the difference
 
 
 def test_final_relinearization_keeps_the_graph_usable():

@@ -36,6 +36,7 @@ class TrialResult:
     true_rejected: int = 0
     updates: int = 0
     max_update_s: float = 0.0
+    final_passes: int = 0  # full relinearisations at the end (BackendSettings.final_relinearizations)
     dim: int = 2
     group_size: int = 0
     params: Dict[str, Any] = field(default_factory=dict)
@@ -107,5 +108,6 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         accepted=len(accepted), rejected=len(rejected), time_s=elapsed,
         false_accepted=len(accepted & false), true_rejected=len(rejected - false),
         updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
+        final_passes=backend.final_passes,
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
     return TrialOutput(result, poses, backend, {k: k in accepted for k in weights})

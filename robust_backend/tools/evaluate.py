@@ -58,10 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perfect", action="store_true", help="injected outliers are exact identities")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dim", type=int, choices=(2, 3), help="default: the dataset's")
-    p.add_argument("--update-every", type=int, default=BackendSettings.update_every, help="keyframes per iSAM2 update")
-    p.add_argument("--relinearize-threshold", type=float, default=BackendSettings.relinearize_threshold)
-    p.add_argument("--relinearize-skip", type=int, default=BackendSettings.relinearize_skip)
-    p.add_argument("--extra-iterations", type=int, default=BackendSettings.extra_iterations)
+    add_settings_arguments(p)
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="mode parameter, e.g. sc.xi=1.0")
     p.add_argument("--json", help="write the result(s) as JSON (one object, or a list for several modes)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -127,6 +124,26 @@ def trial_input(args: argparse.Namespace):
     return dataset_input(dataset, args.outliers, args.policy, args.seed, args.group_size)
 
 
+#: The BackendSettings both `evaluate` and `evaluate sweep` take on the command line.
+SETTINGS_ARGUMENTS = ("update_every", "relinearize_threshold", "relinearize_skip", "extra_iterations",
+                      "final_relinearizations", "final_tolerance")
+
+
+def add_settings_arguments(p: argparse.ArgumentParser) -> None:
+    """--update-every ... --final-tolerance, defaults from BackendSettings (README, "Defaults")."""
+    helps = {"update_every": "keyframes per iSAM2 update",
+             "final_relinearizations": "at most this many full relinearisations at the end (0 = off)",
+             "final_tolerance": "m; the final relinearisations stop when no keyframe moved more than this"}
+    for name in SETTINGS_ARGUMENTS:
+        default = getattr(BackendSettings, name)
+        p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default, help=helps.get(name))
+
+
+def settings_from(args: argparse.Namespace) -> Dict[str, Any]:
+    """The settings given by add_settings_arguments' options."""
+    return {name: getattr(args, name) for name in SETTINGS_ARGUMENTS}
+
+
 def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     from ..evaluation.run import run_stream
 
@@ -136,9 +153,7 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
             raise SystemExit(f"evaluate: unknown mode {m!r}; known: {', '.join(sorted(MODES))}")
     trial = trial_input(args)
     params = parse_params(args.param)
-    settings = BackendSettings(dim=args.dim or trial.dim, update_every=args.update_every,
-                               relinearize_threshold=args.relinearize_threshold,
-                               relinearize_skip=args.relinearize_skip, extra_iterations=args.extra_iterations)
+    settings = BackendSettings(dim=args.dim or trial.dim, **settings_from(args))
     results = []
     for mode in modes:
         label = {"dataset": trial.name, **trial.label}

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from ..graph import BackendSettings
+from .evaluate import add_settings_arguments, settings_from
 
 
 def _csv(text: str) -> List[str]:
@@ -65,10 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-perfect", dest="perfect", action="store_false",
                    help="noisy outlier measurements instead of exact identities (the paper used -p)")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="mode parameter for every trial")
-    p.add_argument("--update-every", type=int, default=BackendSettings.update_every)
-    p.add_argument("--relinearize-threshold", type=float, default=BackendSettings.relinearize_threshold)
-    p.add_argument("--relinearize-skip", type=int, default=BackendSettings.relinearize_skip)
-    p.add_argument("--extra-iterations", type=int, default=BackendSettings.extra_iterations)
+    add_settings_arguments(p)
     p.add_argument("--data", help="datasets directory (default: $ROBUST_BACKEND_DATA, else ../shared/datasets)")
     p.add_argument("--no-poses", dest="save_poses", action="store_false",
                    help="do not keep the first seed's trajectories (<results>.poses/) for the plots")
@@ -80,8 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _settings(args: argparse.Namespace) -> Dict[str, Any]:
     """The BackendSettings that differ from the defaults: they belong to every trial's key."""
-    given = {"update_every": args.update_every, "relinearize_threshold": args.relinearize_threshold,
-             "relinearize_skip": args.relinearize_skip, "extra_iterations": args.extra_iterations}
+    given = settings_from(args)
     return {k: v for k, v in given.items() if v != getattr(BackendSettings, k)}
 
 
