@@ -88,6 +88,12 @@ class BackendSettings:
     # group 1000 seed 2, SC: 76 m incremental) takes ~17, wandering first (README, "Defaults").
     final_relinearizations: int = 50
     final_tolerance: float = 1e-3
+    # After those, solve the final graph again from the odometry guess, as the published batch
+    # solvers start (poses composed along odometry, SC's switches at 1), and keep the solution of
+    # lower objective. The incremental order of arrival can settle in another local minimum:
+    # RingCity SC 1.846 m (objective 110.301) incremental, 1.82 m (110.228) from odometry.
+    # Off by default: it costs a second converged solve at every flush.
+    final_restart: bool = False
     prior_sigma: float = 1e-4  # the first keyframe is anchored at the origin
     max_refresh_rounds: int = 5  # for modes that swap factors after an update (MM)
 
@@ -155,6 +161,7 @@ class Backend:
         self._tx: Optional[_Transaction] = None
         self._relinearized_at = 0  # self.updates at the last final relinearization
         self.final_passes = 0  # full relinearisations the last flush ran (diagnostics)
+        self.restart_objective: Optional[Tuple[float, float]] = None  # (kept, from odometry) at the last restart
 
     def _new_isam(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
@@ -296,11 +303,28 @@ class Backend:
 
     def _final_relinearization(self) -> List[UpdateReport]:
         """Full relinearisations until converged (see BackendSettings), only when the graph changed
-        since the last ones; a report (no new group) when decisions changed."""
+        since the last ones, and the restart from odometry when asked; a report (no new group)
+        when decisions changed."""
         if self.updates == self._relinearized_at or not self.settings.final_relinearizations:
             return []
         start = time.perf_counter()
         faults = len(self.faults)
+        done = self._converge()
+        if self.settings.final_restart:
+            done += self._restart_from_odometry()
+        self.final_passes = done
+        self._relinearized_at = self.updates
+        if not done:
+            return []
+        changed = self._update_decisions([])
+        if not changed:
+            return []
+        return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
+                             self._faults_since(faults))]
+
+    def _converge(self) -> int:
+        """Full relinearisations until no keyframe moves more than final_tolerance (at most
+        final_relinearizations); the number of passes run."""
         done = 0
         before = self._translations()
         for _ in range(self.settings.final_relinearizations):
@@ -312,15 +336,64 @@ class Backend:
             before = after
             if moved <= self.settings.final_tolerance:
                 break
-        self.final_passes = done
-        self._relinearized_at = self.updates
-        if not done:
-            return []
-        changed = self._update_decisions([])
-        if not changed:
-            return []
-        return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
-                             self._faults_since(faults))]
+        return done
+
+    def _restart_from_odometry(self) -> int:
+        """Solve the same factors again from the odometry guess (as a batch solver starts: poses
+        composed along odometry, a mode's own variables at their initial values), converge it like
+        the incremental estimate, and keep whichever has the lower objective (``objective``).
+        The passes run (the rebuild counts as one)."""
+        kept = (self.isam, self._theta_ref, self._estimate, self._lc_factor_indices)
+        kept_mode, kept_objective = self.mode.state(), self.objective()
+        try:
+            current = self.isam.getFactorsUnsafe()
+            factors = {slot: current.at(slot) for slot in range(current.size()) if current.exists(slot)}
+            start = self._odometry_guess()
+            rebuilt = self._rebuild(factors, start, self._lc_factor_indices)
+            if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
+                raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
+        except Exception as err:
+            self._fault(f"final restart from odometry failed, kept the incremental estimate: {_text(err)}")
+            return 0
+        self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
+        self._refresh_mode()
+        self._poses = None
+        passes = 1 + self._converge()
+        self.restart_objective = (kept_objective, self.objective())
+        if self.restart_objective[1] >= kept_objective:
+            self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = kept
+            self.mode.set_state(kept_mode)
+            self._poses = None
+        return passes
+
+    def objective(self) -> float:
+        """What the graph minimises at the current estimate: the factors' error, plus the mode's
+        constant terms the factors leave out (MM's component normalisation)."""
+        return float(self.isam.getFactorsUnsafe().error(self._estimate)) + self.mode.objective_offset(self._in_graph)
+
+    def _odometry_guess(self) -> gtsam.Values:
+        """The current estimate's variables at a batch solver's start: every keyframe composed
+        along the odometry from the first (the anchor's prior mean), every other variable at the
+        initial value its mode gives a new loop closure (SC: switch 1)."""
+        start = gtsam.Values(self._estimate)
+        guess: Dict[int, Pose] = {}
+        for edge in self.odometry:
+            if not guess and self.keyframe_ordinal.get(edge.source) == 0:
+                guess[edge.source] = self._identity()
+            if edge.source in guess and edge.target not in guess:
+                guess[edge.target] = guess[edge.source].compose(edge.measurement)
+        for keyframe, pose in guess.items():
+            key = pose_key(keyframe)
+            if start.exists(key):
+                start.update(key, pose)
+        for index in self._in_graph:
+            lc = self.loop_closures[index]
+            _, extra = self.mode.factors(lc, gaussian_noise(lc.edge.information))
+            for key in extra.keys():
+                if start.exists(key):
+                    start.erase(key)
+            start.insert(extra)
+        return start
 
     def _translations(self) -> Dict[int, np.ndarray]:
         """Every keyframe's position (x, y[, z]): what the convergence test of the final passes watches."""

@@ -91,6 +91,10 @@ def node_parameters() -> List[ParamSpec]:
         ParamSpec("isam2.final_tolerance", d.final_tolerance,
                   "m; the final relinearisations stop when no keyframe moved more than this in a pass",
                   0.0, 100.0, read_only=True),
+        ParamSpec("isam2.final_restart", d.final_restart,
+                  "after the final relinearisations, solve the graph again from the odometry guess (as a batch "
+                  "solver starts) and keep the solution of lower objective (costs a second solve per flush)",
+                  read_only=True),
         ParamSpec("qos_depth", 10000, "keep-last depth of the two input subscriptions", 1, 1000000, read_only=True),
         ParamSpec("publish_period", 0.5, "s; minimum time between path/markers messages (0 = every update; "
                   "always published after an idle flush)", 0.0, 3600.0),
@@ -143,7 +147,8 @@ def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
                            extra_iterations=int(values["isam2.extra_iterations"]),
                            final_relinearizations=int(values.get("isam2.final_relinearizations",
                                                                  BackendSettings.final_relinearizations)),
-                           final_tolerance=float(values.get("isam2.final_tolerance", BackendSettings.final_tolerance)))
+                           final_tolerance=float(values.get("isam2.final_tolerance", BackendSettings.final_tolerance)),
+                           final_restart=bool(values.get("isam2.final_restart", BackendSettings.final_restart)))
 
 
 def mode_params(values: Mapping[str, Any]) -> Dict[str, Any]:

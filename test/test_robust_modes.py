@@ -335,3 +335,60 @@ def test_good_parameters_are_read_and_others_ignored():
     assert mm.scale == 1e-7 and mm.weight == 1.0 and mm.dof == 6
     dcs = make_mode("dcs", 2, {"dcs.phi": 5, "dcs.threshold": 0.2})
     assert dcs.phi == 5.0 and dcs.threshold == 0.2
+
+
+def _ringcity_or_skip():
+    from robust_backend.datasets.catalogue import DatasetNotFound
+    from robust_backend.evaluation.sources import load_dataset
+
+    try:
+        return load_dataset("ringcity")
+    except DatasetNotFound as err:
+        pytest.skip(f"ringcity not available: {err}")
+
+
+def test_final_restart_keeps_the_lower_objective_and_reaches_the_batch_optimum():
+    """RingCity, SC: the incremental order of arrival settles in another local minimum (1.846 m)
+    than a batch solve from odometry (the paper's 1.82 m); final_restart solves again from the
+    odometry guess and keeps the solution of lower objective."""
+    ds = _ringcity_or_skip()
+    stream = robot_stream(ds)
+    out = {}
+    for restart in (False, True):
+        backend = Backend(make_mode("sc", 2), BackendSettings(dim=2, final_restart=restart))
+        backend.run(stream.edges)
+        out[restart] = (backend.objective(), rmse_xy(backend.poses(), ds.ground_truth))
+        if restart:
+            kept, from_odometry = backend.restart_objective
+            assert kept == pytest.approx(out[False][0], rel=1e-9)  # the same incremental solution first
+            assert from_odometry < kept  # RingCity: odometry's basin is the lower one
+            assert backend.objective() == pytest.approx(from_odometry)
+    assert out[True][0] < out[False][0] - 0.05, out
+    assert out[True][1] <= 1.82 < out[False][1], out
+
+
+def test_mm_objective_is_the_max_mixture_negative_log_likelihood():
+    """Backend.objective() for MM = the factors' error + each loop closure's selected component's
+    constant: checked against the mixture written out by hand (min over the two components)."""
+    ds = square_dataset(2)
+    backend = Backend(make_mode("mm", 2), BackendSettings(dim=2, update_every=4))
+    backend.run(robot_stream(ds).edges)
+    mm = backend.mode
+    est = backend.estimate()
+    odometry = 0.0
+    for e in backend.odometry:
+        r = e.measurement.localCoordinates(est.atPose2(pose_key(e.source)).between(est.atPose2(pose_key(e.target))))
+        odometry += 0.5 * float(r @ e.information @ r)
+    mixture = 0.0
+    nulls = 0
+    for index, lc in backend.loop_closures.items():
+        e = lc.edge
+        r = e.measurement.localCoordinates(est.atPose2(pose_key(e.source)).between(est.atPose2(pose_key(e.target))))
+        chi2 = float(r @ e.information @ r)
+        inlier = 0.5 * chi2
+        null = -math.log(mm.weight) - 0.5 * 3 * math.log(mm.scale) + 0.5 * mm.scale * chi2
+        mixture += min(inlier, null)
+        nulls += null < inlier
+    assert nulls >= len(FALSE)  # the false loop closures sit in the null component
+    prior = backend.objective() - odometry - mixture  # the anchor's prior, ~0 at the origin
+    assert abs(prior) < 1e-6, (backend.objective(), odometry, mixture)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, Collection, Dict, List, Mapping, Sequence
 
 import gtsam
 import numpy as np
@@ -105,6 +105,18 @@ class RobustMode(abc.ABC):
         (RRR's clusters that are still open). The graph applies it and asks again until it is
         empty. Default: nothing held."""
         return Selection()
+
+    def objective_offset(self, in_graph: Collection[int]) -> float:
+        """Constant terms of the mode's negative log-likelihood that its factors' error leaves
+        out, for comparing two solutions of the same graph (BackendSettings.final_restart)."""
+        return 0.0
+
+    def state(self) -> Any:
+        """What :meth:`refresh` changes, so a solution the graph discards can be restored."""
+        return None
+
+    def set_state(self, state: Any) -> None:
+        """Undo to a :meth:`state`."""
 
     def refresh(self, estimate: gtsam.Values, in_graph: Sequence[int]) -> List[int]:
         """Loop closures whose factors are stale under the new estimate and must be rebuilt.

@@ -37,7 +37,7 @@ selects at its initial guess.
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, Collection, Dict, List, Mapping, Sequence
 
 import gtsam
 import numpy as np
@@ -117,6 +117,18 @@ class MaxMixtureMode(RobustMode):
                 self.component[index] = want
                 flipped.append(index)
         return flipped
+
+    def objective_offset(self, in_graph: Collection[int]) -> float:
+        """Each null component's -log w - 0.5 d log(scale) (see the module docstring; the inlier's
+        terms are the common zero): the factors' error is only the 0.5 scale chi2."""
+        nulls = sum(1 for index in in_graph if self.component.get(index) == NULL)
+        return nulls * (-math.log(self.weight) - 0.5 * self.dof * math.log(self.scale))
+
+    def state(self) -> Dict[int, int]:
+        return dict(self.component)
+
+    def set_state(self, state: Dict[int, int]) -> None:
+        self.component = dict(state)
 
     def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
         row = self.residuals.row_of.get(lc.index)

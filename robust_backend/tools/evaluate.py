@@ -126,17 +126,22 @@ def trial_input(args: argparse.Namespace):
 
 #: The BackendSettings both `evaluate` and `evaluate sweep` take on the command line.
 SETTINGS_ARGUMENTS = ("update_every", "relinearize_threshold", "relinearize_skip", "extra_iterations",
-                      "final_relinearizations", "final_tolerance")
+                      "final_relinearizations", "final_tolerance", "final_restart")
 
 
 def add_settings_arguments(p: argparse.ArgumentParser) -> None:
     """--update-every ... --final-tolerance, defaults from BackendSettings (README, "Defaults")."""
     helps = {"update_every": "keyframes per iSAM2 update",
              "final_relinearizations": "at most this many full relinearisations at the end (0 = off)",
-             "final_tolerance": "m; the final relinearisations stop when no keyframe moved more than this"}
+             "final_tolerance": "m; the final relinearisations stop when no keyframe moved more than this",
+             "final_restart": "also solve the final graph from the odometry guess, keep the lower objective"}
     for name in SETTINGS_ARGUMENTS:
         default = getattr(BackendSettings, name)
-        p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default, help=helps.get(name))
+        flag = "--" + name.replace("_", "-")
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=helps.get(name))
+        else:
+            p.add_argument(flag, type=type(default), default=default, help=helps.get(name))
 
 
 def settings_from(args: argparse.Namespace) -> Dict[str, Any]:
