@@ -360,7 +360,10 @@ class Backend:
         self._poses = None
         passes = 1 + self._converge()
         self.restart_objective = (kept_objective, self.objective())
-        if self.restart_objective[1] >= kept_objective:
+        keep_restart = self.restart_objective[1] < kept_objective
+        log.info("final restart from odometry: objective %.3f incremental, %.3f from odometry: kept %s",
+                 kept_objective, self.restart_objective[1], "odometry's" if keep_restart else "the incremental")
+        if not keep_restart:
             self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = kept
             self.mode.set_state(kept_mode)
             self._poses = None

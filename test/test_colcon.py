@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("colcon_core", reason="colcon is not installed (pip install colcon-common-extensions)")
 
-import live_harness as H  # noqa: E402
+from robust_backend.tools import live_run as H  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ("backend_node", "dataset_to_bag", "play_bag", "evaluate")

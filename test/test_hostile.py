@@ -376,17 +376,11 @@ def _collect_fields(n: int) -> List[Dict[str, Any]]:
     return out
 
 
-def test_hostile_messages_into_the_live_node(tmp_path):
+def test_hostile_messages_into_the_live_node(tmp_path, backend_node):
     """backend_node (subprocess, loopback) fed a ring with hostile messages in between: it stays up,
     every message sent is in the graph or refused once (persisted document + counters), the path
     stays finite, one warning per refusal and no traceback."""
-    pytest.importorskip("rclpy")
-    try:
-        from robust_backend.tools import live_run as H
-    except ImportError:
-        import live_harness as H
-    if H.executable("backend_node") is None:
-        pytest.skip("backend_node not installed")
+    from robust_backend.tools import live_run as H
     from msg_adapters.types import rclpy_types
     from robust_backend import persist
     from robust_backend.datasets import synthetic

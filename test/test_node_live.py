@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import pytest
 
-import live_harness as H
+from robust_backend.tools import live_run as H
 
 pytest.importorskip("rclpy")
 if H.executable("backend_node") is None:

@@ -19,10 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-try:  # the live machinery may have moved into the package
-    from robust_backend.tools import live_run as H  # type: ignore[attr-defined]
-except ImportError:
-    import live_harness as H
+from robust_backend.tools import live_run as H
 
 from robust_backend import persist
 from robust_backend.datasets import synthetic
@@ -126,16 +123,13 @@ def test_writes_are_atomic(grid, tmp_path):
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
 
 
-def test_bad_initial_graph_is_a_clear_startup_error(tmp_path):
+def test_bad_initial_graph_is_a_clear_startup_error(tmp_path, backend_node):
     import subprocess
 
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "something else"}')
-    exe = H.executable("backend_node")
-    if exe is None:
-        pytest.skip("backend_node not installed")
     config = ["--params-file", str(H.CONFIG)] if H.CONFIG else []
-    proc = subprocess.run([exe, "--ros-args", *config, "-p", f"initial_graph:={bad}"],
+    proc = subprocess.run([backend_node, "--ros-args", *config, "-p", f"initial_graph:={bad}"],
                           env=H.ros_env(H.private_domain()), capture_output=True, text=True, timeout=60)
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "initial_graph" in out and "Traceback" not in out, out
@@ -153,10 +147,7 @@ def _wait_for_file(path: Path, min_edges: int, timeout: float) -> dict:
     raise AssertionError(f"{path} never held {min_edges} edges")
 
 
-def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path):
-    if H.executable("backend_node") is None:
-        pytest.skip("backend_node not installed")
-    pytest.importorskip("rclpy")
+def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path, backend_node):
     dataset, stream = grid
     mode = "gauss"
     messages = H.stream_messages(stream)
