@@ -86,3 +86,5 @@
       max_solves_per_update: 4
       # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
       retest_ratio: 0.5
+      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      intra_odometry: "composed"

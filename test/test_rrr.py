@@ -351,3 +351,81 @@ def test_finish_rounds_are_bounded():
     for index, decision in backend.decisions.items():
         assert decision.accepted == (index not in false), index
     assert sorted(lc_factor_keys(backend)) == sorted(A + B)
+
+
+# ---------------------------------------------------------- intra test with composed odometry
+def _random_chain(dim: int, n: int, seed: int):
+    """A winding odometry chain with correlated (non-diagonal) noise: (edges, covariances)."""
+    rng = np.random.default_rng(seed)
+    d = 3 if dim == 2 else 6
+    edges, covariances = [], []
+    for k in range(n):
+        if dim == 2:
+            z = gtsam.Pose2(1.0 + rng.normal(0, 0.1), rng.normal(0, 0.2), rng.normal(0, 0.3))
+        else:
+            z = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.3, 3)), rng.normal(0, 0.5, 3) + np.array([1.0, 0, 0]))
+        root = rng.normal(0, 0.05, (d, d)) + np.diag(rng.uniform(0.01, 0.1, d))
+        cov = root @ root.T
+        covariances.append(cov)
+        edges.append(Edge(k, k + 1, z, np.linalg.inv(cov), classify(k, k + 1)))
+    return edges, covariances
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_composed_odometry_covariance_is_the_first_order_propagation_along_the_chain(dim):
+    # numerical derivative of the composed relative pose with respect to each edge's noise (on the
+    # right, as GTSAM's between factors take it), summed as J_k Sigma_k J_k^T: independent of the
+    # prefix-sum formula in RRRMode._composed
+    edges, covariances = _random_chain(dim, 12, seed=dim)
+    mode = make_mode("rrr", dim, {})
+    for e in edges:
+        mode._add_odometry(e)
+    a, b = 3, 11
+    d = 3 if dim == 2 else 6
+    pose_type = gtsam.Pose2 if dim == 2 else gtsam.Pose3
+
+    def composed(perturbed: int, delta: np.ndarray):
+        t = pose_type()
+        for k in range(a, b):
+            z = edges[k].measurement
+            if k == perturbed:
+                z = z.compose(pose_type.Expmap(delta))
+            t = t.compose(z)
+        return t
+
+    nominal = composed(-1, np.zeros(d))
+    expected = np.zeros((d, d))
+    h = 1e-6
+    for k in range(a, b):
+        jac = np.zeros((d, d))
+        for j in range(d):
+            step = np.zeros(d)
+            step[j] = h
+            plus = pose_type.Logmap(nominal.between(composed(k, step)))
+            minus = pose_type.Logmap(nominal.between(composed(k, -step)))
+            jac[:, j] = (plus - minus) / (2 * h)
+        expected += jac @ covariances[k] @ jac.T
+    factor = mode._composed(a, b)
+    assert factor.measured().equals(nominal, 1e-9)
+    information = factor.noiseModel().information()
+    np.testing.assert_allclose(np.linalg.inv(information), expected, rtol=1e-5, atol=1e-9)
+
+
+def test_intra_test_with_composed_odometry_matches_the_full_chain():
+    # the same chi2 and the same decisions as solving every pose of the span (RRR's own problem)
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    backend, _, _ = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    for cluster in mode.clusters:
+        outcome = {}
+        for how in ("composed", "full"):
+            mode.config["rrr.intra_odometry"] = how
+            graph, values = mode._intra_graph(cluster.members)
+            result, error = mode._solve(graph, values, mode.config["rrr.intra_iterations"])
+            links = [2.0 * mode._lc_factor[i].error(result) for i in cluster.members]
+            outcome[how] = (graph.size(), 2.0 * error, links)
+        (n_c, total_c, links_c), (n_f, total_f, links_f) = outcome["composed"], outcome["full"]
+        assert n_c < n_f
+        assert total_c == pytest.approx(total_f, rel=2e-2)
+        np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)  # linearisation of the chain
+        assert [c < mode.link_bound for c in links_c] == [c < mode.link_bound for c in links_f]

@@ -5,7 +5,10 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
 
 * **intra-cluster**: odometry + the cluster alone, solved from odometry (batch Gauss-Newton, a few
   iterations, as RRR does). The whole cluster is rejected when the total chi2 exceeds its bound;
-  otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good.
+  otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good. The
+  odometry between the poses the links touch is composed into one edge each (covariance propagated
+  to first order; ``rrr.intra_odometry``, see :meth:`RRRMode._intra_graph`): the same problem with
+  the untouched poses marginalised out, solved over twice the links instead of the whole span.
 * **inter-cluster**: the surviving links, jointly with the accepted clusters (``rrr.joint_test``):
   ``sum`` is RRR's pair of tests (the summed chi2 of all links in the solve, and the chi2 of the
   whole solved graph, each under its bound); ``rrr`` (default) adds RRR's candidate condition (in
@@ -51,6 +54,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
+import numpy as np
 
 from ..edges import Edge, Pose, tangent_dim
 from . import params as P
@@ -65,6 +69,9 @@ CLUSTER_SECONDS = 10.0
 #: What the inter-cluster (joint) test bounds besides RRR's two sums (all links; whole graph).
 JOINT_TESTS = ("rrr", "sum", "candidates", "each")
 
+#: How the intra-cluster test holds the odometry between the poses its links touch.
+INTRA_ODOMETRY = ("composed", "full")
+
 DEFAULTS: Dict[str, Any] = {
     "rrr.cluster_window": -1,  # keyframes; < 0: derived from the two rates below
     "rrr.odometry_rate": 5.0,  # Hz, Table II (real datasets; 0 for Manhattan, Ring, RingCity)
@@ -76,6 +83,7 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
+    "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_graph
 }
 
 
@@ -97,6 +105,7 @@ _VALIDATORS = {
     "rrr.max_clusters_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
+    "rrr.intra_odometry": lambda k, v: P.choice(k, v, INTRA_ODOMETRY),
 }
 
 
@@ -287,6 +296,10 @@ class RRRMode(RobustMode):
         self._chains: Dict[int, Tuple[int, gtsam.NonlinearFactorGraph]] = {}  # lo -> (hi, odometry lo..hi)
         self._odometry: List[Optional[gtsam.NonlinearFactor]] = []
         self._dead_reckoning: List[Pose] = []
+        # prefix sums for composing odometry (see _composed): sum of Ad(DR_k) Sigma_k Ad(DR_k)^T
+        # over the odometry creating ordinals 1..k, and the count of odometry not from ordinal k - 1
+        self._spread: List[np.ndarray] = []
+        self._breaks: List[int] = []
         self._odometry_seen = 0
         # loop closures and clusters
         self._lcs: Dict[int, LoopClosure] = {}
@@ -395,10 +408,17 @@ class RRRMode(RobustMode):
             log.debug("rrr: odometry %s->%s does not create a keyframe; not used in tests", edge.source, edge.target)
             return
         factor = between_factor(edge, gaussian_noise(edge.information), pose_key(edge.source), pose_key(edge.target))
-        source_pose = self._dead_reckoning[self._ordinal[edge.source]]
-        self._new_keyframe(edge.target, factor, source_pose.compose(edge.measurement))
+        source = self._ordinal[edge.source]
+        pose = self._dead_reckoning[source].compose(edge.measurement)
+        ad = pose.AdjointMap()
+        self._spread.append(self._spread[-1] + ad @ np.linalg.inv(edge.information) @ ad.T)
+        self._breaks.append(self._breaks[-1] + (source != len(self._keyframes) - 1))
+        self._new_keyframe(edge.target, factor, pose)
 
     def _new_keyframe(self, keyframe: int, factor: Optional[gtsam.NonlinearFactor], pose: Pose) -> None:
+        if not self._keyframes:
+            self._spread.append(np.zeros((self.dof, self.dof)))
+            self._breaks.append(0)
         self._ordinal[keyframe] = len(self._keyframes)
         self._keyframes.append(keyframe)
         key = pose_key(keyframe)
@@ -495,11 +515,7 @@ class RRRMode(RobustMode):
         """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
         self.stats["intra_tests"] += 1
         members = cluster.members
-        lo, hi = self._span(members)
-        graph = self._chain(lo, hi, self._dead_reckoning[lo])
-        for i in members:
-            graph.add(self._lc_factor[i])
-        values = self._subset(self._dr_values, [(lo, hi)])
+        graph, values = self._intra_graph(members)
         result, error = self._solve(graph, values, self.config["rrr.intra_iterations"])
         if result is None:
             self._kill(cluster)
@@ -523,6 +539,49 @@ class RRRMode(RobustMode):
             cluster.links.add(self._lc_factor[i])
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
+
+    def _intra_graph(self, members: Sequence[int]) -> Tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Odometry over the cluster's span + its links, at dead reckoning (the intra test's problem).
+
+        ``rrr.intra_odometry`` = ``full``: every pose of the span and every odometry edge, as RRR
+        solves it. ``composed`` (default): only the poses the links touch (and the span's ends); the
+        odometry between two of them is one edge, composed along the chain with its covariance
+        propagated to first order (:meth:`_composed`). That is the full problem with the untouched
+        poses marginalised out, exact for the problem linearised at dead reckoning, where the test
+        starts; the chi2 of the chain's edges is held by the composed edge. The solves shrink from
+        the span (City10000: thousands of poses) to twice the cluster's links."""
+        lo, hi = self._span(members)
+        full = (self.config["rrr.intra_odometry"] == "full" or self._breaks[hi] != self._breaks[lo])
+        if full:  # (also when odometry branches inside the span: the chain is not one path)
+            graph = self._chain(lo, hi, self._dead_reckoning[lo])
+            values = self._subset(self._dr_values, [(lo, hi)])
+        else:
+            touched = sorted({lo, hi}.union(k for i in members for k in self._ends[i]))
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(self._anchor(lo, self._dead_reckoning[lo]))
+            values = gtsam.Values()
+            values.insert(self._keys[lo], self._dead_reckoning[lo])
+            for a, b in zip(touched, touched[1:]):
+                graph.add(self._odometry[b] if b == a + 1 else self._composed(a, b))
+                values.insert(self._keys[b], self._dead_reckoning[b])
+        for i in members:
+            graph.add(self._lc_factor[i])
+        return graph, values
+
+    def _composed(self, a: int, b: int) -> gtsam.NonlinearFactor:
+        """The odometry from ordinal a to b (a straight chain) as one edge: dead reckoning's relative
+        pose, and the covariance of composing the chain, to first order. With the noise on the right
+        (GTSAM's between factors), Sigma_ab = sum_k Ad(T_kb^-1) Sigma_k Ad(T_kb^-1)^T over the edges
+        k = a+1..b, and Ad(T_kb^-1) = Ad(DR_b)^-1 Ad(DR_k): a difference of the prefix sums kept in
+        ``_spread``, turned into b's frame, so O(1) per edge whatever the chain's length."""
+        to_b = self._dead_reckoning[b].inverse().AdjointMap()
+        covariance = to_b @ (self._spread[b] - self._spread[a]) @ to_b.T
+        covariance = 0.5 * (covariance + covariance.T)
+        measurement = self._dead_reckoning[a].between(self._dead_reckoning[b])
+        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
+        if self.dim == 2:
+            return gtsam.BetweenFactorPose2(self._keys[a], self._keys[b], measurement, noise)
+        return gtsam.BetweenFactorPose3(self._keys[a], self._keys[b], measurement, noise)
 
     def _kill(self, cluster: Cluster) -> None:
         cluster.state = ClusterState.DEAD
@@ -722,10 +781,14 @@ class RRRMode(RobustMode):
                 self._chains[lo] = (hi, odometry)
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(odometry)
-        key = self._keys[lo]
-        noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
-        graph.add(gtsam.PriorFactorPose2(key, anchor, noise) if self.dim == 2 else gtsam.PriorFactorPose3(key, anchor, noise))
+        graph.add(self._anchor(lo, anchor))
         return graph
+
+    def _anchor(self, ordinal: int, pose: Pose) -> gtsam.NonlinearFactor:
+        """A tight prior holding a test's first pose (the gauge; chi2 does not depend on it)."""
+        key = self._keys[ordinal]
+        noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
+        return gtsam.PriorFactorPose2(key, pose, noise) if self.dim == 2 else gtsam.PriorFactorPose3(key, pose, noise)
 
     def _subset(self, source: gtsam.Values, ranges: Sequence[Tuple[int, int]]) -> gtsam.Values:
         """The poses of ordinals lo..hi (each range) that ``source`` holds: a copy with the other keys
