@@ -25,14 +25,13 @@ from robust_backend.robust.rrr import chi2_quantile
 
 
 def intra_outcome(mode, members, how: str):
-    """(total chi2, per-link chi2, outcome, seconds) of one cluster's intra test solved ``how``."""
-    mode.config["rrr.intra_odometry"] = how
+    """(total chi2, per-link chi2, outcome, seconds, how it was solved) of one cluster's intra
+    test asked to be solved ``how``."""
     start = time.perf_counter()
-    graph, values = mode._intra_graph(members)
-    result, error = mode._solve(graph, values, mode.config["rrr.intra_iterations"])
+    result, error, used = mode._intra_solve(members, how)
     seconds = time.perf_counter() - start
     if result is None:
-        return None, [], "failed", seconds
+        return None, [], "failed", seconds, used
     total = 2.0 * error
     links = [2.0 * mode._lc_factor[i].error(result) for i in members]
     bound = chi2_quantile(mode.quantile, mode.dof * (mode._odometry_count() + len(members)) - 1)
@@ -40,7 +39,7 @@ def intra_outcome(mode, members, how: str):
         outcome = "cluster rejected"
     else:
         outcome = "".join("1" if c < mode.link_bound else "0" for c in links)
-    return total, links, outcome, seconds
+    return total, links, outcome, seconds, used
 
 
 def compare(name: str, args, params) -> dict:
@@ -52,18 +51,21 @@ def compare(name: str, args, params) -> dict:
     out = run_stream(trial.stream, "rrr", BackendSettings(dim=dataset.dim), p, trial.ground_truth, align=trial.align)
     mode = out.backend.mode
     worst_total, worst_abs, worst_link, differ, seconds = 0.0, 0.0, 0.0, [], {"composed": 0.0, "full": 0.0}
+    kept_composed = 0
     for cluster in mode.clusters:
         a = intra_outcome(mode, cluster.members, "composed")
         b = intra_outcome(mode, cluster.members, "full")
         seconds["composed"] += a[3]
         seconds["full"] += b[3]
+        kept_composed += a[4] == "composed"
         if a[2] != b[2]:
             differ.append({"cluster": cluster.id, "composed": [a[0], a[1]], "full": [b[0], b[1]]})
         if a[0] is not None and b[0] is not None:
             worst_total = max(worst_total, abs(a[0] - b[0]) / max(b[0], 1e-9))
             worst_abs = max(worst_abs, abs(a[0] - b[0]))
             worst_link = max([worst_link] + [abs(x - y) for x, y in zip(a[1], b[1])])
-    return {"dataset": name, "clusters": len(mode.clusters), "outcomes_differ": len(differ),
+    return {"dataset": name, "clusters": len(mode.clusters), "solved_composed": kept_composed,
+            "outcomes_differ": len(differ),
             "differing": differ[:10], "max_rel_total_chi2_diff": worst_total, "max_abs_total_chi2_diff": worst_abs,
             "max_abs_link_chi2_diff": worst_link, "intra_seconds": seconds,
             "rmse_m": out.result.rmse_m}

@@ -412,20 +412,22 @@ def test_composed_odometry_covariance_is_the_first_order_propagation_along_the_c
 
 
 def test_intra_test_with_composed_odometry_matches_the_full_chain():
-    # the same chi2 and the same decisions as solving every pose of the span (RRR's own problem)
+    # the same chi2 and the same decisions as solving every pose of the span (RRR's own problem);
+    # the false group (0.06 rad off) bends its chain past COMPOSED_MAX_BEND: solved in full
     ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
-    backend, _, _ = run(ds, {"rrr.cluster_window": 3})
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3})
     mode = backend.mode
+    iterations = mode.config["rrr.intra_iterations"]
     for cluster in mode.clusters:
-        outcome = {}
-        for how in ("composed", "full"):
-            mode.config["rrr.intra_odometry"] = how
-            graph, values = mode._intra_graph(cluster.members)
-            result, error = mode._solve(graph, values, mode.config["rrr.intra_iterations"])
-            links = [2.0 * mode._lc_factor[i].error(result) for i in cluster.members]
-            outcome[how] = (graph.size(), 2.0 * error, links)
-        (n_c, total_c, links_c), (n_f, total_f, links_f) = outcome["composed"], outcome["full"]
-        assert n_c < n_f
-        assert total_c == pytest.approx(total_f, rel=2e-2)
+        members = cluster.members
+        graph, values, _ = mode._composed_problem(members, *mode._span(members))
+        composed, error_c = mode._solve(graph, values, iterations)
+        full, error_f, _ = mode._intra_solve(members, "full")
+        assert composed.size() < full.size()
+        assert 2.0 * error_c == pytest.approx(2.0 * error_f, rel=2e-2)
+        links_c = [2.0 * mode._lc_factor[i].error(composed) for i in members]
+        links_f = [2.0 * mode._lc_factor[i].error(full) for i in members]
         np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)  # linearisation of the chain
         assert [c < mode.link_bound for c in links_c] == [c < mode.link_bound for c in links_f]
+        _, _, used = mode._intra_solve(members, "composed")
+        assert used == ("full" if set(members) <= set(false) else "composed")

@@ -7,8 +7,9 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   iterations, as RRR does). The whole cluster is rejected when the total chi2 exceeds its bound;
   otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good. The
   odometry between the poses the links touch is composed into one edge each (covariance propagated
-  to first order; ``rrr.intra_odometry``, see :meth:`RRRMode._intra_graph`): the same problem with
-  the untouched poses marginalised out, solved over twice the links instead of the whole span.
+  to first order; ``rrr.intra_odometry``, see :meth:`RRRMode._intra_solve`): the same problem with
+  the untouched poses marginalised out, solved over twice the links instead of the whole span,
+  and solved in full where the chain has to bend too far for that linearisation.
 * **inter-cluster**: the surviving links, jointly with the accepted clusters (``rrr.joint_test``):
   ``sum`` is RRR's pair of tests (the summed chi2 of all links in the solve, and the chi2 of the
   whole solved graph, each under its bound); ``rrr`` (default) adds RRR's candidate condition (in
@@ -72,6 +73,10 @@ JOINT_TESTS = ("rrr", "sum", "candidates", "each")
 #: How the intra-cluster test holds the odometry between the poses its links touch.
 INTRA_ODOMETRY = ("composed", "full")
 
+#: A composed odometry edge that turns more than this (rad) in the intra solve, or whose chi2
+#: passes the bound of one edge, sends the test to the full chain (RRRMode._intra_solve).
+COMPOSED_MAX_TURN = 0.2
+
 DEFAULTS: Dict[str, Any] = {
     "rrr.cluster_window": -1,  # keyframes; < 0: derived from the two rates below
     "rrr.odometry_rate": 5.0,  # Hz, Table II (real datasets; 0 for Manhattan, Ring, RingCity)
@@ -83,7 +88,7 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
-    "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_graph
+    "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_solve
 }
 
 
@@ -288,6 +293,7 @@ class RRRMode(RobustMode):
         self.quantile: float = cfg["rrr.chi2_quantile"]
         self.dof = tangent_dim(dim)
         self.link_bound = chi2_quantile(self.quantile, self.dof - 1)
+        self._edge_bound = chi2_quantile(self.quantile, self.dof)  # one composed odometry edge
         # odometry, indexed by ordinal (creation order) of the keyframe it creates
         self._ordinal: Dict[int, int] = {}
         self._keyframes: List[int] = []
@@ -317,7 +323,8 @@ class RRRMode(RobustMode):
         self._in_graph: set = set()
         self._changed: set = set()  # loop closures whose state changed since the last selection
         self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
-        self.stats: Dict[str, int] = {"intra_tests": 0, "joint_solves": 0, "revoked": 0, "recovered": 0}
+        self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "joint_solves": 0, "revoked": 0,
+                                      "recovered": 0}
 
     # ------------------------------------------------------------------ RobustMode interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -515,8 +522,7 @@ class RRRMode(RobustMode):
         """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
         self.stats["intra_tests"] += 1
         members = cluster.members
-        graph, values = self._intra_graph(members)
-        result, error = self._solve(graph, values, self.config["rrr.intra_iterations"])
+        result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
         if result is None:
             self._kill(cluster)
             return
@@ -540,33 +546,66 @@ class RRRMode(RobustMode):
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
 
-    def _intra_graph(self, members: Sequence[int]) -> Tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-        """Odometry over the cluster's span + its links, at dead reckoning (the intra test's problem).
+    def _intra_solve(self, members: Sequence[int], how: str) -> Tuple[Optional[gtsam.Values], float, str]:
+        """Solve the intra test's problem (odometry over the cluster's span + its links, from dead
+        reckoning): the result, the graph's error there, and how it was solved.
 
-        ``rrr.intra_odometry`` = ``full``: every pose of the span and every odometry edge, as RRR
-        solves it. ``composed`` (default): only the poses the links touch (and the span's ends); the
-        odometry between two of them is one edge, composed along the chain with its covariance
-        propagated to first order (:meth:`_composed`). That is the full problem with the untouched
-        poses marginalised out, exact for the problem linearised at dead reckoning, where the test
-        starts; the chi2 of the chain's edges is held by the composed edge. The solves shrink from
-        the span (City10000: thousands of poses) to twice the cluster's links."""
+        ``how`` = ``full``: every pose of the span and every odometry edge, as RRR solves it.
+        ``composed``: only the poses the links touch (and the span's ends); the odometry between
+        two of them is one edge, composed along the chain with its covariance propagated to first
+        order (:meth:`_composed`): the full problem with the untouched poses marginalised out,
+        exact for the problem linearised at dead reckoning, where the test starts. The solve
+        shrinks from the span (City10000: thousands of poses) to twice the links. The solution is
+        kept only when every composed edge stayed within its own noise (chi2 under one edge's
+        bound) and turned less than ``COMPOSED_MAX_TURN``; otherwise the chain had to bend beyond
+        what its linearisation covers and the full problem is solved instead (Bicocca 0.500 with
+        100 outliers: 16 of 105 clusters decided otherwise when the composed solve was always kept)."""
+        iterations = self.config["rrr.intra_iterations"]
         lo, hi = self._span(members)
-        full = (self.config["rrr.intra_odometry"] == "full" or self._breaks[hi] != self._breaks[lo])
-        if full:  # (also when odometry branches inside the span: the chain is not one path)
-            graph = self._chain(lo, hi, self._dead_reckoning[lo])
-            values = self._subset(self._dr_values, [(lo, hi)])
-        else:
-            touched = sorted({lo, hi}.union(k for i in members for k in self._ends[i]))
-            graph = gtsam.NonlinearFactorGraph()
-            graph.add(self._anchor(lo, self._dead_reckoning[lo]))
-            values = gtsam.Values()
-            values.insert(self._keys[lo], self._dead_reckoning[lo])
-            for a, b in zip(touched, touched[1:]):
-                graph.add(self._odometry[b] if b == a + 1 else self._composed(a, b))
-                values.insert(self._keys[b], self._dead_reckoning[b])
+        if how == "composed" and self._breaks[hi] == self._breaks[lo]:  # one straight chain
+            graph, values, composed = self._composed_problem(members, lo, hi)
+            result, error = self._solve(graph, values, iterations)
+            if result is not None and not any(self._bent(f, result) for f in composed):
+                self.stats["intra_composed"] += 1
+                return result, error, "composed"
+        graph = self._chain(lo, hi, self._dead_reckoning[lo])
         for i in members:
             graph.add(self._lc_factor[i])
-        return graph, values
+        result, error = self._solve(graph, self._subset(self._dr_values, [(lo, hi)]), iterations)
+        return result, error, "full"
+
+    def _composed_problem(self, members: Sequence[int], lo: int, hi: int):
+        """The intra problem over the poses the links touch (see _intra_solve): graph, start
+        values, and the composed odometry edges in it."""
+        touched = sorted({lo, hi}.union(k for i in members for k in self._ends[i]))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(self._anchor(lo, self._dead_reckoning[lo]))
+        values = gtsam.Values()
+        values.insert(self._keys[lo], self._dead_reckoning[lo])
+        composed = []
+        for a, b in zip(touched, touched[1:]):
+            if b == a + 1:
+                graph.add(self._odometry[b])
+            else:
+                composed.append(self._composed(a, b))
+                graph.add(composed[-1])
+            values.insert(self._keys[b], self._dead_reckoning[b])
+        for i in members:
+            graph.add(self._lc_factor[i])
+        return graph, values, composed
+
+    def _bent(self, factor: gtsam.NonlinearFactor, result: gtsam.Values) -> bool:
+        """Whether a composed edge bent too far in ``result`` for its linearisation (_intra_solve):
+        beyond the chi2 bound of one edge (the correction is not within the chain's own noise) or
+        by more than COMPOSED_MAX_TURN radians."""
+        if 2.0 * factor.error(result) > self._edge_bound:
+            return True
+        a, b = factor.keys()
+        if self.dim == 2:
+            change = factor.measured().between(result.atPose2(a).between(result.atPose2(b)))
+            return abs(change.theta()) > COMPOSED_MAX_TURN
+        change = factor.measured().between(result.atPose3(a).between(result.atPose3(b)))
+        return float(np.linalg.norm(gtsam.Rot3.Logmap(change.rotation()))) > COMPOSED_MAX_TURN
 
     def _composed(self, a: int, b: int) -> gtsam.NonlinearFactor:
         """The odometry from ordinal a to b (a straight chain) as one edge: dead reckoning's relative
