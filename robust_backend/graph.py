@@ -25,7 +25,7 @@ from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selectio
 
 log = logging.getLogger(__name__)
 
-# Bound on the end-of-stream rounds of a mode's finish() (each round is one iSAM2 update).
+# Bound on the end-of-stream calls of a mode's finish() (each non-empty one is one iSAM2 update).
 MAX_FINISH_ROUNDS = 10000
 
 # Reasons an edge is refused; each is a counter in the diagnostics.
@@ -492,6 +492,8 @@ class Backend:
             view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
             selection = self.mode.finish(view)
             if selection.empty():
+                if selection.more:  # a bounded slice that changed nothing: the next one
+                    continue
                 break
             faults = len(self.faults)
             changed = self._apply(gtsam.NonlinearFactorGraph(), gtsam.Values(), selection, [])

@@ -318,8 +318,8 @@ def test_rrr_joint_test_needs_a_compatible_link_per_candidate(joint_test, accept
 def test_finish_rounds_are_bounded():
     # everything waits for the end of the stream (one update, then flush): the backlog (A, B and the
     # false group F, which passes intra and fails the joint test) is run by finish() in slices of at
-    # most max_clusters_per_update intra tests and max_solves_per_update joint solves, one finish()
-    # call per decision change; the old finish() ran it all in one call (two joint solves there)
+    # most max_clusters_per_update intra tests and max_solves_per_update joint solves, one slice per
+    # finish() call (Selection.more asks for the next); the first finish() ran it all in one call
     ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
     params = {"rrr.cluster_window": 3, "rrr.max_clusters_per_update": 1, "rrr.max_solves_per_update": 1}
     stream = robot_stream(ds)
@@ -344,7 +344,7 @@ def test_finish_rounds_are_bounded():
     backend.flush()
     assert len(calls) >= 3 and slices
     assert all(s["intra_tests"] <= 1 and s["joint_solves"] <= 1 for s in slices)
-    assert all(c["joint_solves"] <= 1 for c in calls)
+    assert all(c["intra_tests"] <= 1 and c["joint_solves"] <= 1 for c in calls)  # one slice a call
     assert sum(c["joint_solves"] for c in calls) >= 2  # F failed the joint test, then A + B passed
     assert calls[-1] == {k: 0 for k in calls[-1]}  # the last call: nothing left, empty selection
     false = stream.false_loop_closure_ordinals

@@ -61,6 +61,8 @@ class Selection:
     # decisions that changed without entering or leaving the graph (RRR rejecting a loop
     # closure it held back); the graph re-decides them so the change is reported
     decided: List[int] = field(default_factory=list)
+    # from finish(): the mode has more end-of-stream work, call again even if this one is empty
+    more: bool = False
 
     def empty(self) -> bool:
         return not (self.add or self.remove or self.decided)

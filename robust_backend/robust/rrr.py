@@ -35,8 +35,8 @@ selection. Its rounds are bounded the same way (at most ``rrr.max_clusters_per_u
 and ``rrr.max_solves_per_update`` joint solves per slice): a finish round is what one unbounded
 pass over the backlog decides (every closed cluster intra-tested, then one joint test of all
 candidates and due re-tests, from the estimate at the round's start), cut into slices; each
-finish call returns the first slice that changes a decision (slices that change none, e.g. intra
-tests that pass, run on in the same call, since an empty selection ends the graph's loop).
+finish call runs one slice and returns what it changed, flagged ``Selection.more`` so that the
+graph calls again (also after a slice that changed nothing, e.g. intra tests that pass).
 
 Conventions taken from the RRR code (github.com/ylatif/rrr, 2012): chi2 values are ``r^T Omega r``
 (twice GTSAM's factor error); a single link is tested with ``d - 1`` degrees of freedom and a set
@@ -353,19 +353,18 @@ class RRRMode(RobustMode):
 
     def finish(self, view: GraphView) -> Selection:
         """End of the stream: close every open cluster and run the backlog in bounded slices (module
-        doc); returns the first slice that changes a decision, empty only when no work is left (the
-        graph calls this again after applying each non-empty selection)."""
+        doc), one slice per call; ``more`` asks the graph to call again, an empty selection without
+        it means no work is left."""
         self._sync(view)
         self._cluster_pending()
         self._close(math.inf)
-        while True:
-            if self._round is None:
-                if not (self._closed or self._candidates or self._retest_due()):
-                    return Selection()
-                self._round = FinishRound(gtsam.Values(view.estimate))
-            selection = self._finish_slice()
-            if not selection.empty():
-                return selection
+        if self._round is None:
+            if not (self._closed or self._candidates or self._retest_due()):
+                return Selection()
+            self._round = FinishRound(gtsam.Values(view.estimate))
+        selection = self._finish_slice()
+        selection.more = True  # the next call finds out whether work is left
+        return selection
 
     def _finish_slice(self) -> Selection:
         """One bounded slice of the finish round in progress: intra tests of closed clusters, then
