@@ -93,7 +93,8 @@ def main(argv=None) -> int:
     if "ringcity" in trials:  # no injected outliers: every rejection is of a true loop closure
         summary["ringcity_true_rejected"] = trials["ringcity"]["true_rejected"]
         summary["ringcity_rmse_m"] = round(trials["ringcity"]["rmse_m"], 3)
-    print(json.dumps({"params": {"table_ii": TABLE_II, "extra": args.param}, "records": records,
+    print(json.dumps({"params": {"table_ii": {d: q for (d, m), q in PAPER_PARAMS.items() if m == "rrr"},
+                                 "extra": args.param}, "records": records,
                       "trials": trials, "summary": summary}, indent=2))
     return 0
 

@@ -43,6 +43,8 @@
       final_relinearizations: 50
       # [ro] m; the final relinearisations stop when no keyframe moved more than this in a pass; [0.0, 100.0]
       final_tolerance: 0.001
+      # [ro] ... or when the objective changed by less than this share of itself in a pass; [0.0, 1.0]
+      final_error_tolerance: 1.0e-06
       # [ro] after the final relinearisations, solve the graph again from the odometry guess (as a batch solver starts) and keep the solution of lower objective (costs a second solve per flush)
       final_restart: false
     markers:

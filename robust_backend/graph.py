@@ -88,6 +88,11 @@ class BackendSettings:
     # group 1000 seed 2, SC: 76 m incremental) takes ~17, wandering first (README, "Defaults").
     final_relinearizations: int = 50
     final_tolerance: float = 1e-3
+    # ... or when the objective changed by less than this share in a pass: a graph that outliers
+    # wrecked (gauss, RRR with false loop closures accepted) creeps towards its optimum a few
+    # per cent of the way per pass with the error long settled (Manhattan + 1000 random, gauss:
+    # error 110711.4 from pass 17 on, 1 mm moves only after 38, RMSE the same from pass 1)
+    final_error_tolerance: float = 1e-6
     # After those, solve the final graph again from the odometry guess, as the published batch
     # solvers start (poses composed along odometry, SC's switches at 1), and keep the solution of
     # lower objective. The incremental order of arrival can settle in another local minimum:
@@ -323,10 +328,12 @@ class Backend:
                              self._faults_since(faults))]
 
     def _converge(self) -> int:
-        """Full relinearisations until no keyframe moves more than final_tolerance (at most
-        final_relinearizations); the number of passes run."""
+        """Full relinearisations until no keyframe moves more than final_tolerance or the objective
+        changes by less than final_error_tolerance of itself (at most final_relinearizations);
+        the number of passes run."""
         done = 0
         before = self._translations()
+        objective = self.objective()
         for _ in range(self.settings.final_relinearizations):
             if not self._relinearize_all():
                 break
@@ -334,7 +341,10 @@ class Backend:
             after = self._translations()
             moved = _largest_move(before, after)
             before = after
+            previous, objective = objective, self.objective()
             if moved <= self.settings.final_tolerance:
+                break
+            if abs(previous - objective) <= self.settings.final_error_tolerance * max(abs(previous), 1.0):
                 break
         return done
 

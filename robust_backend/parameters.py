@@ -91,6 +91,9 @@ def node_parameters() -> List[ParamSpec]:
         ParamSpec("isam2.final_tolerance", d.final_tolerance,
                   "m; the final relinearisations stop when no keyframe moved more than this in a pass",
                   0.0, 100.0, read_only=True),
+        ParamSpec("isam2.final_error_tolerance", d.final_error_tolerance,
+                  "... or when the objective changed by less than this share of itself in a pass",
+                  0.0, 1.0, read_only=True),
         ParamSpec("isam2.final_restart", d.final_restart,
                   "after the final relinearisations, solve the graph again from the odometry guess (as a batch "
                   "solver starts) and keep the solution of lower objective (costs a second solve per flush)",
@@ -148,6 +151,8 @@ def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
                            final_relinearizations=int(values.get("isam2.final_relinearizations",
                                                                  BackendSettings.final_relinearizations)),
                            final_tolerance=float(values.get("isam2.final_tolerance", BackendSettings.final_tolerance)),
+                           final_error_tolerance=float(values.get("isam2.final_error_tolerance",
+                                                                  BackendSettings.final_error_tolerance)),
                            final_restart=bool(values.get("isam2.final_restart", BackendSettings.final_restart)))
 
 

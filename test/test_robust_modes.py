@@ -187,6 +187,21 @@ def test_flush_leaves_a_converged_estimate(mode):
         assert poses[0][0] > 10 * max(poses[BackendSettings.final_relinearizations][0], 1e-4), poses  # the test can tell the difference
 
 
+def test_final_passes_stop_when_the_objective_settles():
+    """gauss takes the 4 false loop closures in: its passes creep (the largest move shrinks a few per
+    cent a pass) with the objective settled long before; with the move test switched off
+    (final_tolerance 0) the objective test alone stops them, and without it they run on."""
+    passes, objectives = {}, {}
+    for error_tolerance in (BackendSettings.final_error_tolerance, 0.0):
+        backend = Backend(make_mode("gauss", 2), BackendSettings(dim=2, update_every=4, final_tolerance=0.0,
+                                                                 final_error_tolerance=error_tolerance))
+        backend.run(robot_stream(square_dataset(2)).edges)
+        passes[error_tolerance], objectives[error_tolerance] = backend.final_passes, backend.objective()
+    assert 1 <= passes[BackendSettings.final_error_tolerance] < passes[0.0], passes
+    settled = objectives[BackendSettings.final_error_tolerance]
+    assert abs(settled - objectives[0.0]) <= 1e-4 * settled  # stopping early lost nothing
+
+
 def test_final_relinearization_keeps_the_graph_usable():
     """After a final relinearisation (a rebuilt iSAM2, factor slots renumbered) the stream goes on:
     MM keeps swapping components by slot, and the result equals an uninterrupted run's decisions."""

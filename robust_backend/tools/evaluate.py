@@ -126,7 +126,7 @@ def trial_input(args: argparse.Namespace):
 
 #: The BackendSettings both `evaluate` and `evaluate sweep` take on the command line.
 SETTINGS_ARGUMENTS = ("update_every", "relinearize_threshold", "relinearize_skip", "extra_iterations",
-                      "final_relinearizations", "final_tolerance", "final_restart")
+                      "final_relinearizations", "final_tolerance", "final_error_tolerance", "final_restart")
 
 
 def add_settings_arguments(p: argparse.ArgumentParser) -> None:
@@ -134,6 +134,7 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
     helps = {"update_every": "keyframes per iSAM2 update",
              "final_relinearizations": "at most this many full relinearisations at the end (0 = off)",
              "final_tolerance": "m; the final relinearisations stop when no keyframe moved more than this",
+             "final_error_tolerance": "... or when the objective changed by less than this share in a pass",
              "final_restart": "also solve the final graph from the odometry guess, keep the lower objective"}
     for name in SETTINGS_ARGUMENTS:
         default = getattr(BackendSettings, name)
