@@ -20,7 +20,7 @@
     flush_timeout: 1.0
     # s; how long a complete group waits for loop closures still in flight on the other topic (unless a later loop closure already arrived; time spent in updates does not count); [0.0, 60.0]
     reorder_window: 0.2
-    # s; how long a loop closure naming a keyframe not created yet is held before it is refused as future_keyframe (sooner once odometry continues from a keyframe stamped after it; time spent in updates does not count); [0.0, 3600.0]
+    # s; how long a loop closure naming a keyframe not created yet waits for odometry: it is refused as future_keyframe once odometry continues from a keyframe stamped after it, or once no odometry edge arrived for this long since it came (time spent in updates does not count); [0.0, 3600.0]
     hold_timeout: 10.0
     # s; period of the diagnostics message; [0.01, 3600.0]
     diagnostics_period: 1.0

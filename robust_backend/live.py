@@ -8,12 +8,15 @@ run of the same stream:
 
 * a loop closure naming a keyframe that odometry has not created yet is *held* and submitted as
   soon as the keyframe exists. It expires, and is refused as ``future_keyframe``, once odometry
-  has continued from a keyframe stamped after it (the keyframe should exist by then), after
-  ``hold_timeout`` not counting the time spent in updates, or at an idle flush. Not after a short
-  silence of the odometry topic: under load one topic can stall for seconds while the other
-  keeps coming, and a valid loop closure must not be lost to that. The odometry watermark is the
-  stamp of a keyframe odometry continued *from*, so one odometry edge stamped far ahead (a dead
-  end the chain never continues from) cannot expire every held loop closure;
+  has continued from a keyframe stamped after it (the keyframe should exist by then), or once
+  the odometry topic has been silent for ``hold_timeout`` since the edge arrived (time spent in
+  updates not counted). Not while odometry is still arriving, and not at an idle flush: the
+  executor serves the two topics alternately, so on a loaded machine the odometry topic, which
+  has more messages, can trail the loop closures by many seconds of stamps (and a lost DDS
+  sample stalls one topic until the writer's next heartbeat); a valid loop closure must not be
+  lost to that. The odometry watermark is the stamp of a keyframe odometry continued *from*, so
+  one odometry edge stamped far ahead (a dead end the chain never continues from) cannot expire
+  every held loop closure;
 * a complete group is folded only when it is *settled*: a loop closure stamped after the group's
   last keyframe has arrived (the loop-closure topic is in stamp order, so nothing of the group
   is still in flight), or ``reorder_window`` has passed since the group became complete, not
@@ -89,12 +92,14 @@ class LiveGraph:
         self._last_arrival = float("-inf")
         self._last_update_end = float("-inf")
         self._busy = 0.0  # s spent in updates so far
+        self._odom_arrival = (float("-inf"), 0.0)  # (arrival of the newest odometry edge, _busy then)
 
     # ------------------------------------------------------------ intake
     def offer(self, edge: Edge, now: float) -> List[Refusal]:
         """Submit (or hold) one received edge; the refusals it caused, to be logged once each."""
         self._last_arrival = max(self._last_arrival, now)
         if edge.kind is EdgeKind.ODOMETRY:
+            self._odom_arrival = max(self._odom_arrival, (now, self._busy))
             return self._offer_odometry(edge, now)
         if self._is_future(edge):
             self._held.append(Held(edge, now, self._busy))
@@ -115,7 +120,8 @@ class LiveGraph:
         for _, keyframe in created:
             self._created(keyframe, now)
         refusals = self._release()
-        refusals += self._expire(lambda h: h.edge.stamp < self._odom_watermark)
+        refusals += self._expire(lambda h: h.edge.stamp < self._odom_watermark, now,
+                                 f"odometry went on from a keyframe stamped {self._odom_watermark:.3f} s")
         return refusals
 
     def _created(self, keyframe: int, now: float) -> None:
@@ -146,13 +152,20 @@ class LiveGraph:
         self._held = [h for h in self._held if not (h.edge.source in known and h.edge.target in known)]
         return [r for r in (self._submit(h.edge) for h in ready) if r is not None]
 
-    def _expire(self, stale: Callable[[Held], bool]) -> List[Refusal]:
-        """Give up on held loop closures: submitting them now gets their refusal."""
+    def _expire(self, stale: Callable[[Held], bool], now: float, why: str) -> List[Refusal]:
+        """Give up on held loop closures: submitting them now gets their refusal, which says
+        how long the edge was held and why it stopped waiting (the log line a user reads)."""
         gone = [h for h in self._held if stale(h)]
         if not gone:
             return []
         self._held = [h for h in self._held if not stale(h)]
-        return [r for r in (self._submit(h.edge) for h in gone) if r is not None]
+        refusals = []
+        for held in gone:
+            refusal = self._submit(held.edge)
+            if refusal is not None:
+                refusal.message += f" (held {now - held.arrival:.1f} s; {why})"
+                refusals.append(refusal)
+        return refusals
 
     # ------------------------------------------------------------ policy
     def group_of_ordinal(self, ordinal: int) -> int:
@@ -180,8 +193,10 @@ class LiveGraph:
         return self._waited(*self._group_started.get(self._next_group + 1, (now, self._busy)), now)
 
     def _hold_expires(self, held: Held) -> float:
-        """When ``held`` has waited ``hold_timeout`` after its arrival (update time not counted)."""
-        return held.arrival + self.settings.hold_timeout + (self._busy - held.busy)
+        """When odometry has been silent for ``hold_timeout`` since ``held`` arrived (update time
+        not counted): a trailing odometry topic that still delivers keeps the edge waiting."""
+        since, busy_then = max((held.arrival, held.busy), self._odom_arrival)
+        return since + self.settings.hold_timeout + (self._busy - busy_then)
 
     def _held_expired(self, now: float) -> bool:
         """The first held edge is the oldest, so it expires first."""
@@ -196,7 +211,7 @@ class LiveGraph:
             return "expire"
         if self.backend.complete_groups() and self._settled(now):
             return "step"
-        if (self.backend.pending() or self._held) and self._idle(now):
+        if self.backend.pending() and self._idle(now):
             return "flush"
         return None
 
@@ -208,18 +223,19 @@ class LiveGraph:
             times.append(self._hold_expires(self._held[0]))
         if self.backend.complete_groups():
             times.append(now + max(0.0, w - self._open_time(now)))
-        if self.backend.pending() or self._held:
+        if self.backend.pending():
             times.append(self._quiet_since(self._last_arrival) + self.settings.flush_timeout)
         return min(times) if times else None
 
     def fold(self, now: float) -> FoldResult:
-        """Do at most one thing: expire held edges, fold one group, or flush everything."""
+        """Do at most one thing: expire held edges, fold one group, or flush everything queued."""
         action = self.due(now)
         result = FoldResult(action)
         if action is None:
             return result
         if action == "expire":
-            result.refusals = self._expire(lambda h: now >= self._hold_expires(h))
+            result.refusals = self._expire(lambda h: now >= self._hold_expires(h), now,
+                                           f"no odometry for hold_timeout {self.settings.hold_timeout:g} s")
             return result
         began = self._clock()
         try:
@@ -227,7 +243,6 @@ class LiveGraph:
                 report = self.backend.step()
                 result.reports = [report] if report is not None else []
             else:
-                result.refusals = self._expire(lambda h: True)
                 result.reports = self.backend.flush()
         except Exception as err:  # the node must keep running; counted as solver_error
             result.error = f"{type(err).__name__}: {err}"

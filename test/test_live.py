@@ -142,6 +142,43 @@ def test_held_loop_closure_survives_an_odometry_stall_and_expires_after_hold_tim
     assert result.action == "expire" and [r.reason for r in result.refusals] == ["future_keyframe"]
 
 
+def test_held_loop_closure_waits_for_a_trailing_odometry_topic_past_hold_timeout():
+    """The executor serves both topics alternately, so under load odometry (more messages) trails
+    the loop closures: while odometry still arrives, a held loop closure neither expires after
+    hold_timeout nor at an idle flush; it is folded when its keyframe comes (the failure CI saw:
+    hundreds of valid loop closures refused 11 s after they came while odometry caught up)."""
+    live, clock = _live(settings=BackendSettings(update_every=5), flush=1.0)
+    odo = _odometry(40)
+    for e in odo[:3]:
+        live.offer(e, 0.0)
+    early = Edge(30, 2, gtsam.Pose2(-28, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 30.0)
+    assert live.offer(early, 0.0) == [] and live.held() == 1
+    log: list = []
+    for i, e in enumerate(odo[3:29]):  # odometry trickles in, one edge per 0.9 s: 23 s in all
+        clock.t = 0.9 * (i + 1)
+        assert live.offer(e, clock.t) == []
+        _drain(live, clock, log)
+    assert log == [] and live.held() == 1
+    clock.t += 0.95  # quiet for almost flush_timeout, then the keyframe comes
+    assert live.offer(odo[29], clock.t) == [] and live.held() == 0
+    assert live.backend.loop_closures[0].edge is early
+
+
+def test_idle_flush_folds_what_is_queued_and_keeps_held_loop_closures():
+    """Both topics silent for flush_timeout (a DDS stall at the end of a stream): the queued edges
+    are folded, the held loop closure keeps waiting for hold_timeout of odometry silence."""
+    live, clock = _live(settings=BackendSettings(update_every=10), flush=1.0)
+    for e in _odometry(3):
+        live.offer(e, 0.0)
+    live.offer(Edge(8, 1, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 8.0), 0.0)
+    result = live.fold(1.0)
+    assert result.action == "flush" and result.refusals == [] and live.held() == 1
+    assert live.due(5.0) is None and live.next_deadline(5.0) == pytest.approx(10.0)
+    result = live.fold(10.0)
+    assert result.action == "expire" and [r.reason for r in result.refusals] == ["future_keyframe"]
+    assert "no odometry for hold_timeout 10 s" in result.refusals[0].message and live.queue_length() == 0
+
+
 def test_complete_group_waits_for_loop_closures_in_flight():
     live, clock = _live(settings=BackendSettings(update_every=2), window=0.2)
     odo = _odometry(4)
