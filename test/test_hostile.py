@@ -204,10 +204,12 @@ def test_loop_closure_before_any_odometry_in_every_mode():
             backend.submit(lc)
         assert err.value.reason == "unknown_keyframe" and backend.rejected == {"unknown_keyframe": 1}
         assert backend.flush() == [] and backend.poses() == {}
-        # through the live intake it is held (its keyframes may still come), then refused once it expires
+        # through the live intake it is held (its keyframes may still come), then refused once it
+        # expires: hold_timeout (10 s) without odometry, not at the idle flush (1 s)
         live = LiveGraph(Backend(make_mode(mode, 2), BackendSettings(dim=2)), LiveSettings(0.2, 1.0), clock=lambda: 0.0)
         assert live.offer(lc, 0.0) == [] and live.held() == 1
-        result = live.fold(5.0)
+        assert live.fold(5.0).refusals == [] and live.held() == 1
+        result = live.fold(10.0)
         assert [r.reason for r in result.refusals] == ["unknown_keyframe"] and live.held() == 0
         assert live.backend.rejected == {"unknown_keyframe": 1} and live.backend.poses() == {}
 
