@@ -68,25 +68,27 @@
       # [ro] DCS: a loop closure is accepted iff its scale >= this
       threshold: 0.5
     rrr:
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR cluster window in keyframes (< 0: 10 s * odometry_rate / place_recognition_rate)
       cluster_window: -1
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: odometry rate in Hz (paper Table II; 0 = every loop closure its own cluster)
       odometry_rate: 5.0
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: place recognition rate in Hz (paper Table II)
       place_recognition_rate: 1.0
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: quantile of the chi2 bounds of every test
       chi2_quantile: 0.95
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: Gauss-Newton iterations of the intra-cluster solve
       intra_iterations: 4
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: Gauss-Newton iterations of the joint (inter-cluster) solve
       joint_iterations: 4
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR joint test: rrr (paper) | sum | candidates | each (robust/rrr.py)
       joint_test: "rrr"
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: clusters entering a test per update (bounds the work)
       max_clusters_per_update: 10
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: joint solves per update (bounds the work)
       max_solves_per_update: 4
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR: a rejected cluster is re-tested once its chi2 at the estimate fell below this share
       retest_ratio: 0.5
-      # [ro] parameter of robust mode 'rrr' (see robust/rrr.py)
+      # [ro] RRR intra test odometry: composed (first order, checked) | full (paper)
       intra_odometry: "composed"
+      # [ro] RRR: 0 = off (paper); > 0 rejects a candidate without a joint solve when its linearised chi2 in the live graph exceeds this many per-link bounds (not in RRR)
+      joint_screen: 0.0

@@ -431,3 +431,58 @@ def test_intra_test_with_composed_odometry_matches_the_full_chain():
         assert [c < mode.link_bound for c in links_c] == [c < mode.link_bound for c in links_f]
         _, _, used = mode._intra_solve(members, "composed")
         assert used == ("full" if set(members) <= set(false) else "composed")
+
+
+# ------------------------------------------------------------------------ rrr.joint_screen
+def _chi2_after_adding(backend, factor) -> float:
+    """The link's chi2 after a batch solve of the live graph with the link added."""
+    graph = gtsam.NonlinearFactorGraph()
+    graph.push_back(backend.isam.getFactorsUnsafe())
+    graph.add(factor)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, backend.isam.calculateEstimate()).optimize()
+    return 2.0 * factor.error(result)
+
+
+@pytest.mark.parametrize("offset, low, high", [((1.2, 0.6, 0.06), 0.5, 0.8), ((3.0, -1.5, 0.3), 1.0, 1.35)])
+def test_predicted_chi2_is_near_the_link_chi2_after_adding_it_to_the_graph(offset, low, high):
+    """_predicted_chi2 (iSAM2's marginals, linearised) against the real thing: the link added to
+    the whole graph and solved. Without the poses' cross-covariance it comes out lower on this
+    60-pose loop (0.66x for the 1.2 m offset the joint test rejects: chi2 20-35, at the estimate
+    ~2e4), the safe side for a screen; when 3 m off and strongly nonlinear, up to 1.3x higher
+    (chi2 60-350): hence the screen's factor of margin. With joint_screen 0 nothing is screened."""
+    ds = world(110, A + B, F, gtsam.Pose2(*offset))
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3})
+    mode = backend.mode
+    assert mode.stats["screened"] == 0
+    mode._covariance = backend._marginal_covariance
+    estimate = backend.isam.calculateEstimate()
+    assert not any(backend.in_graph(lc) for lc in false)
+    for lc in sorted(false):
+        predicted = mode._predicted_chi2(lc, estimate)
+        actual = _chi2_after_adding(backend, mode._lc_factor[lc])
+        assert low * actual < predicted < high * actual, (lc, predicted, actual)
+    # and far from the chi2 at the estimate, which ignores that the graph gives way
+    assert predicted < 0.9 * 2.0 * mode._lc_factor[lc].error(estimate)
+
+
+def test_joint_screen_rejects_a_false_link_without_a_joint_solve():
+    """One false link (2.6 m, 0.16 rad off) passes RRR's intra test (odometry alone bends to it;
+    2.7 m off it would not) and fails its joint test; in the live graph it is predicted above
+    the per-link bound 5.99: screened at factor 1, before the intra test (a one-link cluster),
+    no joint solve, the same decisions.
+    (The 5-link cluster 1.2 m off is not screened: each link alone is predicted within the
+    bound; only jointly do they fail.)"""
+    ds = world(110, A + B, [(75, 15)], gtsam.Pose2(2.6, 1.3, 0.16))
+    plain, false, _ = run(ds, {"rrr.cluster_window": 3})
+    screened, _, _ = run(ds, {"rrr.cluster_window": 3, "rrr.joint_screen": 1.0})
+    [lc] = false
+    plain_cluster = plain.mode.clusters[plain.mode.cluster_of(lc)]
+    cluster = screened.mode.clusters[screened.mode.cluster_of(lc)]
+    assert plain_cluster.state is cluster.state is rrr.ClusterState.REJECTED
+    assert plain_cluster.intra_passed and not cluster.intra_passed
+    assert screened.mode.stats["screened"] == 1 and plain.mode.stats["screened"] == 0
+    assert screened.mode.stats["joint_solves"] == plain.mode.stats["joint_solves"] - 1
+    assert screened.mode.stats["intra_tests"] == plain.mode.stats["intra_tests"] - 1
+    for index, decision in screened.decisions.items():
+        assert decision.accepted == plain.decisions[index].accepted == (index not in false), index
+    assert sorted(lc_factor_keys(screened)) == sorted(A + B)

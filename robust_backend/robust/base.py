@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Collection, Dict, List, Mapping, Sequence
+from typing import Any, Callable, Collection, Dict, List, Mapping, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -76,6 +76,9 @@ class GraphView:
     estimate: gtsam.Values
     loop_closures: Mapping[int, LoopClosure]
     newest_keyframe: int
+    # marginal covariance of one pose key in the live graph, None when the key is not in it or
+    # the solver cannot say; RRR's rrr.joint_screen uses it
+    marginal_covariance: Optional[Callable[[int], Optional[np.ndarray]]] = None
 
 
 class RobustMode(abc.ABC):
