@@ -496,7 +496,7 @@ class Backend:
     def _view(self) -> GraphView:
         """What the mode may read of the graph when it selects."""
         return GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe,
-                         self._marginal_covariance)
+                         self._marginal_covariance, self._joint_covariance)
 
     def _marginal_covariance(self, key: int) -> Optional[np.ndarray]:
         """iSAM2's marginal covariance of one variable (at its linearisation point; cheap: iSAM2
@@ -506,6 +506,15 @@ class Backend:
         try:
             return np.asarray(self.isam.marginalCovariance(key))
         except RuntimeError:  # e.g. indeterminant: the mode does without
+            return None
+
+    def _joint_covariance(self, key_a: int, key_b: int) -> Optional[np.ndarray]:
+        """iSAM2's joint marginal covariance of two variables (at its linearisation point)."""
+        if not (self.isam.valueExists(key_a) and self.isam.valueExists(key_b)):
+            return None
+        try:
+            return np.asarray(self.isam.jointMarginalCovariance([key_a, key_b]).fullMatrix())
+        except RuntimeError:
             return None
 
     def _finish_mode(self) -> List[UpdateReport]:

@@ -443,22 +443,24 @@ def _chi2_after_adding(backend, factor) -> float:
     return 2.0 * factor.error(result)
 
 
-@pytest.mark.parametrize("offset, low, high", [((1.2, 0.6, 0.06), 0.5, 0.8), ((3.0, -1.5, 0.3), 1.0, 1.35)])
-def test_predicted_chi2_is_near_the_link_chi2_after_adding_it_to_the_graph(offset, low, high):
+@pytest.mark.parametrize("offset, joint, low, high", [
+    ((1.2, 0.6, 0.06), True, 0.9, 1.1), ((1.2, 0.6, 0.06), False, 0.5, 0.8),
+    ((3.0, -1.5, 0.3), True, 1.0, 1.35), ((3.0, -1.5, 0.3), False, 1.0, 1.35)])
+def test_predicted_chi2_is_near_the_link_chi2_after_adding_it_to_the_graph(offset, joint, low, high):
     """_predicted_chi2 (iSAM2's marginals, linearised) against the real thing: the link added to
-    the whole graph and solved. Without the poses' cross-covariance it comes out lower on this
-    60-pose loop (0.66x for the 1.2 m offset the joint test rejects: chi2 20-35, at the estimate
-    ~2e4), the safe side for a screen; when 3 m off and strongly nonlinear, up to 1.3x higher
-    (chi2 60-350): hence the screen's factor of margin. With joint_screen 0 nothing is screened."""
+    the whole graph and solved. For the 1.2 m offset the joint test rejects (chi2 20-35; ~2e4 at
+    the estimate) within 10 % with the joint marginal; without the cross-covariance lower (0.66x),
+    the safe side for a screen; when 3 m off and strongly nonlinear (chi2 60-350) both up to 1.3x
+    higher: hence the screen's factor of margin. With joint_screen 0 nothing is screened."""
     ds = world(110, A + B, F, gtsam.Pose2(*offset))
     backend, false, _ = run(ds, {"rrr.cluster_window": 3})
     mode = backend.mode
     assert mode.stats["screened"] == 0
-    mode._covariance = backend._marginal_covariance
+    mode._covariance, mode._joint_covariance = backend._marginal_covariance, backend._joint_covariance
     estimate = backend.isam.calculateEstimate()
     assert not any(backend.in_graph(lc) for lc in false)
     for lc in sorted(false):
-        predicted = mode._predicted_chi2(lc, estimate)
+        predicted = mode._predicted_chi2(lc, estimate, joint)
         actual = _chi2_after_adding(backend, mode._lc_factor[lc])
         assert low * actual < predicted < high * actual, (lc, predicted, actual)
     # and far from the chi2 at the estimate, which ignores that the graph gives way

@@ -76,9 +76,10 @@ class GraphView:
     estimate: gtsam.Values
     loop_closures: Mapping[int, LoopClosure]
     newest_keyframe: int
-    # marginal covariance of one pose key in the live graph, None when the key is not in it or
-    # the solver cannot say; RRR's rrr.joint_screen uses it
+    # marginal covariance of one pose key in the live graph, and the joint one of two (blocks in
+    # the order asked); None when a key is not in it or the solver cannot say (rrr.joint_screen)
     marginal_covariance: Optional[Callable[[int], Optional[np.ndarray]]] = None
+    joint_covariance: Optional[Callable[[int, int], Optional[np.ndarray]]] = None
 
 
 class RobustMode(abc.ABC):

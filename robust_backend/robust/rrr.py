@@ -344,6 +344,7 @@ class RRRMode(RobustMode):
         self._changed: set = set()  # loop closures whose state changed since the last selection
         self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
         self._covariance: Optional[Callable[[int], Optional[np.ndarray]]] = None  # GraphView.marginal_covariance
+        self._joint_covariance: Optional[Callable[[int, int], Optional[np.ndarray]]] = None  # ... joint_covariance
         self._estimate: Optional[gtsam.Values] = None  # the live estimate at the last select / finish
         self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "joint_solves": 0, "revoked": 0,
                                       "recovered": 0, "screened": 0}
@@ -425,6 +426,7 @@ class RRRMode(RobustMode):
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph has folded in since the last call (creation order)."""
         self._covariance = view.marginal_covariance
+        self._joint_covariance = view.joint_covariance
         self._estimate = view.estimate
         odometry = view.odometry
         for edge in odometry[self._odometry_seen:]:
@@ -739,33 +741,43 @@ class RRRMode(RobustMode):
         if factor <= 0.0 or self.config["rrr.joint_test"] != "rrr" or self._covariance is None:
             return False
         cluster = self.clusters[cid]
-        predicted = [self._predicted_chi2(i, estimate) for i in cluster.good]
-        if any(p is None for p in predicted) or min(predicted) <= factor * self.link_bound:
-            return False
+        bound = factor * self.link_bound
+        predicted = [self._predicted_chi2(i, estimate, joint=False) for i in cluster.good]
+        if any(p is None or p <= bound for p in predicted):  # not clear without cross-covariances
+            predicted = [self._predicted_chi2(i, estimate, joint=True) for i in cluster.good]
+            if any(p is None or p <= bound for p in predicted):
+                return False
         self.stats["screened"] += 1
         self._reject(cluster)
         return True
 
-    def _predicted_chi2(self, lc: int, estimate: gtsam.Values) -> Optional[float]:
+    def _predicted_chi2(self, lc: int, estimate: gtsam.Values, joint: bool) -> Optional[float]:
         """One link's chi2 once added to the live graph, linearised there: the link with its two
         poses, whose relative pose may move from its current value with the covariance the live
         graph gives it, J P J^T, J = [-Ad(T_ab^-1), I] (right perturbations, GTSAM's convention),
-        solved. P is iSAM2's marginal of each pose without their cross-covariance (a joint
-        marginal costs ~20x): along a chain the poses are positively correlated, so the relative
-        covariance comes out larger and the prediction smaller, i.e. the screen errs towards the
-        joint solve (test_rrr: 0.66x the real chi2 on a 60-pose loop, 1.1-1.3x when 3 m off and
-        strongly nonlinear). None when the graph cannot say."""
+        solved. P is iSAM2's joint marginal of the two poses (``joint``), or, ~20x cheaper, each
+        pose's own marginal without the cross-covariance: along a chain the poses are positively
+        correlated, so the relative covariance then comes out larger and the prediction smaller,
+        erring towards the joint solve (test_rrr: with the cross-covariance within 10 % of the
+        real chi2 on a 60-pose loop, without it 0.66x; both up to 1.3x when 3 m off and strongly
+        nonlinear; far from the origin the marginals are wide and only the joint one tells).
+        None when the graph cannot say."""
         a, b = (self._keys[k] for k in self._ends[lc])
         if not (estimate.exists(a) and estimate.exists(b)):
-            return None
-        cov_a, cov_b = self._covariance(a), self._covariance(b)
-        if cov_a is None or cov_b is None:
             return None
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         pose_a, pose_b = read(a), read(b)
         relative = pose_a.between(pose_b)
-        to_b = relative.inverse().AdjointMap()
-        covariance = to_b @ cov_a @ to_b.T + cov_b
+        d = self.dof
+        if joint:
+            p = self._joint_covariance(a, b) if self._joint_covariance is not None else None
+        else:
+            cov_a, cov_b = self._covariance(a), self._covariance(b)
+            p = None if cov_a is None or cov_b is None else np.block([[cov_a, np.zeros((d, d))], [np.zeros((d, d)), cov_b]])
+        if p is None:
+            return None
+        jacobian = np.hstack([-relative.inverse().AdjointMap(), np.eye(d)])
+        covariance = jacobian @ p @ jacobian.T
         covariance = 0.5 * (covariance + covariance.T) + 1e-12 * np.eye(self.dof)
         noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
         graph = gtsam.NonlinearFactorGraph()
