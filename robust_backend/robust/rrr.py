@@ -742,6 +742,11 @@ class RRRMode(RobustMode):
             return False
         cluster = self.clusters[cid]
         bound = factor * self.link_bound
+        # the graph giving way only lowers a link's chi2: within the bound at the estimate already
+        # (most true loop closures), it cannot be predicted beyond it; no marginals needed
+        at_estimate = [self._chi2_at([i], estimate) for i in cluster.good]
+        if any(c is None or c <= bound for c in at_estimate):
+            return False
         predicted = [self._predicted_chi2(i, estimate, joint=False) for i in cluster.good]
         if any(p is None or p <= bound for p in predicted):  # not clear without cross-covariances
             predicted = [self._predicted_chi2(i, estimate, joint=True) for i in cluster.good]
