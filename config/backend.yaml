@@ -90,5 +90,3 @@
       retest_ratio: 0.5
       # [ro] RRR intra test odometry: composed (first order, checked) | full (paper)
       intra_odometry: "composed"
-      # [ro] RRR: 0 = off (paper); > 0 rejects a candidate without a joint solve when its linearised chi2 in the live graph exceeds this many per-link bounds (not in RRR)
-      joint_screen: 0.0

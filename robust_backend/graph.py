@@ -480,7 +480,7 @@ class Backend:
             self.rejected["solver_error"] += 1
             graph, values, keyframes, odometry = gtsam.NonlinearFactorGraph(), gtsam.Values(), 0, []
 
-        view = self._view()
+        view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
         try:
             selection = self.mode.select(new_lcs, view)
         except Exception as err:  # a mode's own solve (RRR) failed: its new loop closures are refused
@@ -493,37 +493,13 @@ class Backend:
         return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
                             time.perf_counter() - start, changed, self._faults_since(faults))
 
-    def _view(self) -> GraphView:
-        """What the mode may read of the graph when it selects."""
-        return GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe,
-                         self._marginal_covariance, self._joint_covariance)
-
-    def _marginal_covariance(self, key: int) -> Optional[np.ndarray]:
-        """iSAM2's marginal covariance of one variable (at its linearisation point; cheap: iSAM2
-        caches the separator marginals, where a joint marginal of two is ~20x the cost)."""
-        if not self.isam.valueExists(key):
-            return None
-        try:
-            return np.asarray(self.isam.marginalCovariance(key))
-        except RuntimeError:  # e.g. indeterminant: the mode does without
-            return None
-
-    def _joint_covariance(self, key_a: int, key_b: int) -> Optional[np.ndarray]:
-        """iSAM2's joint marginal covariance of two variables (at its linearisation point)."""
-        if not (self.isam.valueExists(key_a) and self.isam.valueExists(key_b)):
-            return None
-        try:
-            return np.asarray(self.isam.jointMarginalCovariance([key_a, key_b]).fullMatrix())
-        except RuntimeError:
-            return None
-
     def _finish_mode(self) -> List[UpdateReport]:
         """End of a stream: apply what the mode still has to decide (RRR's open clusters), one
         selection per round, until it has nothing left (or MAX_FINISH_ROUNDS)."""
         reports = []
         for _ in range(MAX_FINISH_ROUNDS):
             start = time.perf_counter()
-            view = self._view()
+            view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
             selection = self.mode.finish(view)
             if selection.empty():
                 if selection.more:  # a bounded slice that changed nothing: the next one

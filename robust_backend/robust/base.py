@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Callable, Collection, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Collection, Dict, List, Mapping, Sequence
 
 import gtsam
 import numpy as np
@@ -76,10 +76,6 @@ class GraphView:
     estimate: gtsam.Values
     loop_closures: Mapping[int, LoopClosure]
     newest_keyframe: int
-    # marginal covariance of one pose key in the live graph, and the joint one of two (blocks in
-    # the order asked); None when a key is not in it or the solver cannot say (rrr.joint_screen)
-    marginal_covariance: Optional[Callable[[int], Optional[np.ndarray]]] = None
-    joint_covariance: Optional[Callable[[int, int], Optional[np.ndarray]]] = None
 
 
 class RobustMode(abc.ABC):

@@ -52,7 +52,7 @@ import functools
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
 import numpy as np
@@ -89,7 +89,6 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
     "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_solve
-    "rrr.joint_screen": 0.0,  # 0 = off (RRR); > 0: see RRRMode._screened (not in the paper)
 }
 
 #: The README's parameter table (parameters.py reads it).
@@ -105,8 +104,6 @@ DESCRIPTIONS: Dict[str, str] = {
     "rrr.max_solves_per_update": "RRR: joint solves per update (bounds the work)",
     "rrr.retest_ratio": "RRR: a rejected cluster is re-tested once its chi2 at the estimate fell below this share",
     "rrr.intra_odometry": "RRR intra test odometry: composed (first order, checked) | full (paper)",
-    "rrr.joint_screen": "RRR: 0 = off (paper); > 0 rejects a candidate without a joint solve when its "
-                        "linearised chi2 in the live graph exceeds this many per-link bounds (not in RRR)",
 }
 
 
@@ -129,7 +126,6 @@ _VALIDATORS = {
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
     "rrr.intra_odometry": lambda k, v: P.choice(k, v, INTRA_ODOMETRY),
-    "rrr.joint_screen": lambda k, v: P.number(k, v, low=0.0),
 }
 
 
@@ -245,7 +241,6 @@ class Cluster:
     tested_version: int = -1  # accepted-set version at its last joint test
     tested_chi2: float = math.inf  # its chi2 at the live estimate when last tested
     span: Tuple[int, int] = (0, 0)  # odometry span of ``good`` (set when it passes intra)
-    intra_passed: bool = False  # False while screened before its intra test (rrr.joint_screen)
     links: Any = None  # gtsam graph of the ``good`` links (set when it passes intra)
 
 
@@ -343,11 +338,8 @@ class RRRMode(RobustMode):
         self._in_graph: set = set()
         self._changed: set = set()  # loop closures whose state changed since the last selection
         self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
-        self._covariance: Optional[Callable[[int], Optional[np.ndarray]]] = None  # GraphView.marginal_covariance
-        self._joint_covariance: Optional[Callable[[int, int], Optional[np.ndarray]]] = None  # ... joint_covariance
-        self._estimate: Optional[gtsam.Values] = None  # the live estimate at the last select / finish
         self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "joint_solves": 0, "revoked": 0,
-                                      "recovered": 0, "screened": 0}
+                                      "recovered": 0}
 
     # ------------------------------------------------------------------ RobustMode interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -425,9 +417,6 @@ class RRRMode(RobustMode):
     # ----------------------------------------------------------------------------- odometry
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph has folded in since the last call (creation order)."""
-        self._covariance = view.marginal_covariance
-        self._joint_covariance = view.joint_covariance
-        self._estimate = view.estimate
         odometry = view.odometry
         for edge in odometry[self._odometry_seen:]:
             self._add_odometry(edge)
@@ -545,10 +534,8 @@ class RRRMode(RobustMode):
 
     def _intra(self, cluster: Cluster) -> None:
         """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
-        members = cluster.members
-        if len(members) == 1 and self._screened_before_intra(cluster):
-            return
         self.stats["intra_tests"] += 1
+        members = cluster.members
         result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
         if result is None:
             self._kill(cluster)
@@ -566,33 +553,12 @@ class RRRMode(RobustMode):
         if not cluster.good:
             self._kill(cluster)
             return
-        self._set_links(cluster)
-        cluster.intra_passed = True
-        cluster.state = ClusterState.CANDIDATE
-        self._candidates.append(cluster.id)
-
-    def _set_links(self, cluster: Cluster) -> None:
-        """The span and the factor graph of a cluster's good links (what its joint tests use)."""
         cluster.span = self._span(cluster.good)
         cluster.links = gtsam.NonlinearFactorGraph()
         for i in cluster.good:
             cluster.links.add(self._lc_factor[i])
-
-    def _screened_before_intra(self, cluster: Cluster) -> bool:
-        """rrr.joint_screen for a one-link cluster, before its intra test: that test can only pass
-        it on unchanged or reject it, and for a link spanning the map it is a solve of the whole
-        chain. Screened, it is rejected without being intra-tested; were it recovered later, it
-        goes back to the intra test first (_recoverable)."""
-        if self.config["rrr.joint_screen"] <= 0.0 or self._estimate is None:
-            return False
-        cluster.good = list(cluster.members)
-        self._set_links(cluster)
-        if self._screened(cluster.id, self._estimate):
-            chi2 = self._chi2_at(cluster.good, self._estimate)
-            cluster.tested_chi2 = chi2 if chi2 is not None else math.inf
-            return True
-        cluster.good = []
-        return False
+        cluster.state = ClusterState.CANDIDATE
+        self._candidates.append(cluster.id)
 
     def _intra_solve(self, members: Sequence[int], how: str) -> Tuple[Optional[gtsam.Values], float, str]:
         """Solve the intra test's problem (odometry over the cluster's span + its links, from dead
@@ -688,11 +654,7 @@ class RRRMode(RobustMode):
                 continue
             chi2 = self._chi2_at(c.good, estimate)
             if chi2 is not None and chi2 < ratio * c.tested_chi2:
-                if c.intra_passed:
-                    out.append(c.id)
-                else:  # screened before its intra test: that test first
-                    c.state, c.good = ClusterState.CLOSED, []
-                    self._closed.append(c.id)
+                out.append(c.id)
             else:
                 c.tested_version = self._version  # not moved closer: wait for the next change
         return out
@@ -707,7 +669,7 @@ class RRRMode(RobustMode):
     def _inter(self, group: List[int], estimate: gtsam.Values, max_solves: float) -> List[int]:
         """Joint test of ``group`` (prepared) with the accepted clusters; drop the worst until it
         passes. Returns the candidates left untested when the solve budget ran out (they wait)."""
-        candidates = [cid for cid in group if not self._screened(cid, estimate)]
+        candidates = list(group)
         solves = 0
         starts: Dict[tuple, tuple] = {}  # start values per set of pieces (the estimate is fixed here)
         while candidates:
@@ -726,77 +688,6 @@ class RRRMode(RobustMode):
             else:
                 self._revoke(self.clusters[worst], estimate)
         return []
-
-    def _screened(self, cid: int, estimate: gtsam.Values) -> bool:
-        """``rrr.joint_screen`` > 0 (not in RRR): reject a candidate without a joint solve when even
-        its best link is predicted to fail RRR's candidate condition by that factor.
-
-        The prediction is the joint test linearised at the live estimate (:meth:`_predicted_chi2`).
-        Meant for random false loop closures spanning the map, each of which otherwise costs a
-        solve of the whole graph (City10000). Differs from RRR in two ways: a screened candidate is
-        judged against the accepted set alone (not with the other candidates of its joint test),
-        and it does not count as evidence against an accepted cluster (no revoking through it).
-        Only with ``rrr.joint_test`` = ``rrr`` (the candidate condition is that test's)."""
-        factor = self.config["rrr.joint_screen"]
-        if factor <= 0.0 or self.config["rrr.joint_test"] != "rrr" or self._covariance is None:
-            return False
-        cluster = self.clusters[cid]
-        bound = factor * self.link_bound
-        # the graph giving way only lowers a link's chi2: within the bound at the estimate already
-        # (most true loop closures), it cannot be predicted beyond it; no marginals needed
-        at_estimate = [self._chi2_at([i], estimate) for i in cluster.good]
-        if any(c is None or c <= bound for c in at_estimate):
-            return False
-        predicted = [self._predicted_chi2(i, estimate, joint=False) for i in cluster.good]
-        if any(p is None or p <= bound for p in predicted):  # not clear without cross-covariances
-            predicted = [self._predicted_chi2(i, estimate, joint=True) for i in cluster.good]
-            if any(p is None or p <= bound for p in predicted):
-                return False
-        self.stats["screened"] += 1
-        self._reject(cluster)
-        return True
-
-    def _predicted_chi2(self, lc: int, estimate: gtsam.Values, joint: bool) -> Optional[float]:
-        """One link's chi2 once added to the live graph, linearised there: the link with its two
-        poses, whose relative pose may move from its current value with the covariance the live
-        graph gives it, J P J^T, J = [-Ad(T_ab^-1), I] (right perturbations, GTSAM's convention),
-        solved. P is iSAM2's joint marginal of the two poses (``joint``), or, ~20x cheaper, each
-        pose's own marginal without the cross-covariance: along a chain the poses are positively
-        correlated, so the relative covariance then comes out larger and the prediction smaller,
-        erring towards the joint solve (test_rrr: with the cross-covariance within 10 % of the
-        real chi2 on a 60-pose loop, without it 0.66x; both up to 1.3x when 3 m off and strongly
-        nonlinear; far from the origin the marginals are wide and only the joint one tells).
-        None when the graph cannot say."""
-        a, b = (self._keys[k] for k in self._ends[lc])
-        if not (estimate.exists(a) and estimate.exists(b)):
-            return None
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
-        pose_a, pose_b = read(a), read(b)
-        relative = pose_a.between(pose_b)
-        d = self.dof
-        if joint:
-            p = self._joint_covariance(a, b) if self._joint_covariance is not None else None
-        else:
-            cov_a, cov_b = self._covariance(a), self._covariance(b)
-            p = None if cov_a is None or cov_b is None else np.block([[cov_a, np.zeros((d, d))], [np.zeros((d, d)), cov_b]])
-        if p is None:
-            return None
-        jacobian = np.hstack([-relative.inverse().AdjointMap(), np.eye(d)])
-        covariance = jacobian @ p @ jacobian.T
-        covariance = 0.5 * (covariance + covariance.T) + 1e-12 * np.eye(self.dof)
-        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(self._anchor(self._ends[lc][0], pose_a))
-        if self.dim == 2:
-            graph.add(gtsam.BetweenFactorPose2(a, b, relative, noise))
-        else:
-            graph.add(gtsam.BetweenFactorPose3(a, b, relative, noise))
-        graph.add(self._lc_factor[lc])
-        values = gtsam.Values()
-        values.insert(a, pose_a)
-        values.insert(b, pose_b)
-        result, _ = self._solve(graph, values, self.config["rrr.joint_iterations"])
-        return None if result is None else 2.0 * self._lc_factor[lc].error(result)
 
     def _worst(self, result: JointResult, candidates: List[int]) -> int:
         """The cluster with the worst consistency index (its chi2 over its own bound).
