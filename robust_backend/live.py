@@ -143,24 +143,26 @@ class LiveGraph:
             return Refusal(err.reason, str(err), edge)
         return None
 
+    def _take_held(self, wanted: Callable[[Held], bool]) -> List[Held]:
+        """Remove and return the held edges ``wanted`` picks (arrival order kept; asked once each)."""
+        taken: List[Held] = []
+        kept: List[Held] = []
+        for held in self._held:
+            (taken if wanted(held) else kept).append(held)
+        self._held = kept
+        return taken
+
     def _release(self) -> List[Refusal]:
         """Submit held loop closures whose keyframes now exist, in arrival order."""
         known = self.backend.keyframe_ordinal
-        ready = [h for h in self._held if h.edge.source in known and h.edge.target in known]
-        if not ready:
-            return []
-        self._held = [h for h in self._held if not (h.edge.source in known and h.edge.target in known)]
+        ready = self._take_held(lambda h: h.edge.source in known and h.edge.target in known)
         return [r for r in (self._submit(h.edge) for h in ready) if r is not None]
 
     def _expire(self, stale: Callable[[Held], bool], now: float, why: str) -> List[Refusal]:
         """Give up on held loop closures: submitting them now gets their refusal, which says
         how long the edge was held and why it stopped waiting (the log line a user reads)."""
-        gone = [h for h in self._held if stale(h)]
-        if not gone:
-            return []
-        self._held = [h for h in self._held if not stale(h)]
         refusals = []
-        for held in gone:
+        for held in self._take_held(stale):
             refusal = self._submit(held.edge)
             if refusal is not None:
                 refusal.message += f" (held {now - held.arrival:.1f} s; {why})"
