@@ -46,20 +46,9 @@ def mode_defaults() -> Dict[str, Any]:
     return out
 
 
-# Used when a mode module has no DESCRIPTIONS dict of its own.
-KNOWN_MODE_DESCRIPTIONS = {
-    "sc.xi": "SC switch prior sigma Xi (paper: 1)",
-    "sc.threshold": "SC: a loop closure is accepted iff its switch weight >= this",
-    "sc.switch_function": "SC switch function: linear (paper) | sigmoid",
-    "mm.weight": "MM weight of the null (outlier) component (paper: 0.01)",
-    "mm.scale": "MM information scale of the null component (paper: 1e-12)",
-    "dcs.phi": "DCS kernel parameter Phi",
-    "dcs.threshold": "DCS: a loop closure is accepted iff its scale >= this",
-}
-
-
 def _mode_descriptions() -> Dict[str, str]:
-    out: Dict[str, str] = dict(KNOWN_MODE_DESCRIPTIONS)
+    """Each mode module's DESCRIPTIONS (a parameter without one gets a generic line)."""
+    out: Dict[str, str] = {}
     for cls in MODES.values():
         module = sys.modules.get(getattr(cls, "__module__", ""))
         out.update(getattr(module, "DESCRIPTIONS", {}) or {})

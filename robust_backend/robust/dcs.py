@@ -23,6 +23,11 @@ from .base import Decision, LoopClosure, RobustMode, State, between_factor, pose
 from .residuals import Residuals
 
 DEFAULTS: Dict[str, Any] = {"dcs.phi": 1.0, "dcs.threshold": 0.5}
+#: The README's parameter table (parameters.py reads it).
+DESCRIPTIONS: Dict[str, str] = {
+    "dcs.phi": "DCS kernel parameter Phi",
+    "dcs.threshold": "DCS: a loop closure is accepted iff its scale >= this",
+}
 
 _VALIDATORS = {
     "dcs.phi": lambda k, v: P.number(k, v, low=0.0, low_open=True),

@@ -47,6 +47,11 @@ from .base import Decision, LoopClosure, RobustMode, State, between_factor, gaus
 from .residuals import Residuals
 
 DEFAULTS: Dict[str, Any] = {"mm.weight": 0.01, "mm.scale": 1e-12}
+#: The README's parameter table (parameters.py reads it).
+DESCRIPTIONS: Dict[str, str] = {
+    "mm.weight": "MM weight of the null (outlier) component (paper: 0.01)",
+    "mm.scale": "MM information scale of the null component (paper: 1e-12)",
+}
 
 _VALIDATORS = {
     "mm.weight": lambda k, v: P.number(k, v, low=0.0, high=1.0, low_open=True),

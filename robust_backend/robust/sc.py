@@ -59,6 +59,12 @@ from . import params as P
 from .base import Decision, LoopClosure, RobustMode, State, aux_key, pose_key
 
 DEFAULTS: Dict[str, Any] = {"sc.xi": 1.0, "sc.threshold": 0.5, "sc.switch_function": "linear"}
+#: The README's parameter table (parameters.py reads it).
+DESCRIPTIONS: Dict[str, str] = {
+    "sc.xi": "SC switch prior sigma Xi (paper: 1)",
+    "sc.threshold": "SC: a loop closure is accepted iff its switch weight >= this",
+    "sc.switch_function": "SC switch function: linear (paper) | sigmoid",
+}
 SWITCH_FUNCTIONS = ("linear", "sigmoid")
 SIGMOID_LIMIT = 10.0  # Vertigo's SwitchVariableSigmoid range
 
