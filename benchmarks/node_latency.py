@@ -39,8 +39,7 @@ def measure(stream, source, bag: Path, mode: str, workdir: Path, timeout: float,
     out = {"finished": run.finished, "returncode": run.returncode, "wall_s": round(run.elapsed, 3),
            "keyframes": int(d.get("keyframes", 0)), "loop_closures": int(d.get("loop_closures", 0)),
            "updates": int(d.get("updates", 0)), "rejected": int(d.get("loop_closures_rejected", 0))}
-    for q in ("p50", "p99", "max"):
-        out[f"update_latency_{q}_s"] = float(d.get(f"update_latency_{q}_s", "nan"))
+    out.update(L.update_latency(d))
     # Sustained rate: the first path holding every keyframe but the last group (which waits for the
     # node's end-of-stream windows, not for work): its keyframes / its arrival after the first edge.
     almost = max(1, out["keyframes"] - update_every)
@@ -50,7 +49,7 @@ def measure(stream, source, bag: Path, mode: str, workdir: Path, timeout: float,
         out["keyframes_per_s"] = round(first[0] / first[1], 2)
         out["keyframes_per_s_window"] = {"keyframes": first[0], "seconds": round(first[1], 3)}
     if run.finished and run.recording.paths:
-        poses = L.path_poses(run.recording.paths[-1][1], run.order, source.dim)
+        poses = L.final_poses(run.recording, run.order, source.dim)
         out["rmse_m"] = round(rmse_xy(poses, source.ground_truth, align=not source.ground_truth_in_graph_frame), 4)
     else:
         out["log_tail"] = run.log[-2000:]

@@ -185,7 +185,7 @@ def main(argv=None) -> int:
         "latency_first_1000": stats(updates[:1000]), "latency_last_1000": stats(updates[-1000:]),
     })
     if finished and rec.paths:
-        poses = H.path_poses(rec.paths[-1][1], order)
+        poses = H.final_poses(rec, order)
         if dataset.ground_truth:
             result["rmse_m"] = round(rmse_xy(poses, dataset.ground_truth, align=not dataset.ground_truth_in_graph_frame), 4)
     if finished and state.exists() and not args.no_restore_check:

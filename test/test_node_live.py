@@ -88,7 +88,7 @@ def test_live_matches_offline(bags, world_name, mode, tmp_path):
     assert "Traceback" not in log
 
     # (a) every keyframe, RMSE as offline
-    live_poses = H.path_poses(rec.paths[-1][1], order)
+    live_poses = H.final_poses(rec, order)
     assert len(live_poses) == len(offline.poses) == len(order)
     align = not source.ground_truth_in_graph_frame
     live_rmse = rmse_xy(live_poses, source.ground_truth, align=align)
@@ -168,7 +168,7 @@ def test_malformed_edges_are_refused_once_and_change_nothing(tmp_path):
         assert len(lines) == 1, (reason, lines)
         assert "WARN" in lines[0]
         assert rec.diagnostics.get(f"rejected_edges.{reason}") == "1", (reason, rec.diagnostics)
-    live_poses = H.path_poses(rec.paths[-1][1], order)
+    live_poses = H.final_poses(rec, order)
     assert len(live_poses) == len(offline.poses)
     for k, pose in offline.poses.items():
         assert np.allclose(np.asarray(live_poses[k].translation()), np.asarray(pose.translation()), atol=1e-6), k

@@ -211,7 +211,7 @@ def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path, backend_no
 
     # the path of an uninterrupted run (the offline run of the same stream groups as the live node)
     reference = run_stream(stream, mode, BackendSettings())
-    poses = H.path_poses(rec.paths[-1][1], order)
+    poses = H.final_poses(rec, order)
     restarted_rmse = rmse_xy(poses, dataset.ground_truth)
     reference_rmse = rmse_xy(reference.poses, dataset.ground_truth)
     max_diff = max(float(np.hypot(*(np.asarray(poses[k].translation()) - np.asarray(p.translation()))))

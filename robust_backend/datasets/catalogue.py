@@ -229,6 +229,15 @@ def available(
     return [_DISPLAY.get(n, n) for n in names]
 
 
+def is_present(name: str, data_dir: Optional[Union[str, os.PathLike]] = None) -> bool:
+    """Whether every file of catalogue dataset ``name`` is in the data directory (False for a
+    name the catalogue does not know or when no data directory is found)."""
+    try:
+        return not _missing(resolve_data_dir(data_dir), entry(name))
+    except (DatasetNotFound, UnknownDataset):
+        return False
+
+
 def _locate(root: Path, rel: str) -> Path:
     """The file, or its ``.gz`` copy (SOURCES.md allows compressed copies)."""
     p = root / rel
@@ -312,6 +321,6 @@ def load_file(
 
 
 __all__ = [
-    "DatasetNotFound", "UnknownDataset", "Entry", "ENV_VAR", "BICOCCA_VARIANTS", "available",
+    "DatasetNotFound", "UnknownDataset", "Entry", "ENV_VAR", "BICOCCA_VARIANTS", "available", "is_present",
     "candidate_data_dirs", "canonical_name", "entry", "load", "load_file", "resolve_data_dir",
 ]

@@ -170,14 +170,9 @@ SYNTHETIC_STAND_INS: Dict[str, str] = {"manhattan": "synthetic_grid", "city10000
 def present(dataset: str, data_dir: Optional[str] = None) -> bool:
     """Whether ``dataset`` can be loaded here (synthetic worlds always can)."""
     from ..datasets import synthetic
-    from ..datasets.catalogue import DatasetNotFound, UnknownDataset, canonical_name, entry, _missing, resolve_data_dir
+    from ..datasets.catalogue import is_present
 
-    if dataset in synthetic.SYNTHETIC_NAMES or os.path.isfile(dataset):
-        return True
-    try:
-        return not _missing(resolve_data_dir(data_dir), entry(canonical_name(dataset)))
-    except (DatasetNotFound, UnknownDataset):
-        return False
+    return dataset in synthetic.SYNTHETIC_NAMES or os.path.isfile(dataset) or is_present(dataset, data_dir)
 
 
 def with_stand_ins(protocol: Protocol, data_dir: Optional[str] = None,

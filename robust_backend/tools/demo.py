@@ -104,14 +104,13 @@ def run_live_modes(args: argparse.Namespace, out_dir: Path) -> Tuple[List[Dict[s
             print(f"did not finish (see {logs}/node_{mode}.log)")
             rows.append({"mode": mode, "loop_closures": len(closures)})
             continue
-        poses = L.path_poses(rec.paths[-1][1], run.order, source.dim)
+        poses = L.final_poses(rec, run.order, source.dim)
         decisions = L.final_decisions(rec, keys, source.dim)
         row = score(mode, poses, decisions, len(closures), false, source.ground_truth,
                     align=not source.ground_truth_in_graph_frame)
         d = rec.diagnostics or {}
-        row.update(updates=int(d.get("updates", 0)), latency_p50_s=float(d.get("update_latency_p50_s", "nan")),
-                   latency_p99_s=float(d.get("update_latency_p99_s", "nan")),
-                   latency_max_s=float(d.get("update_latency_max_s", "nan")), time_s=run.elapsed)
+        latency = {k[len("update_"):]: v for k, v in L.update_latency(d).items()}  # latency_p50_s ...
+        row.update(updates=int(d.get("updates", 0)), time_s=run.elapsed, **latency)
         rows.append(row)
         print(f"RMSE {row['rmse_m']:.3f} m, {row['rejected']} rejected, {run.elapsed:.1f} s", flush=True)
         drawn = [(i, j, decisions[n]) for n, (i, j) in enumerate(closures) if n in decisions]

@@ -284,6 +284,21 @@ def path_poses(path_msg, order: Sequence[int], dim: int = 2) -> Dict[int, Any]:
     return {k: msg_to_pose(p.pose, dim) for k, p in zip(order, path_msg.poses)}
 
 
+def final_poses(recording: Recording, order: Sequence[int], dim: int = 2) -> Dict[int, Any]:
+    """Keyframe id -> pose of the last path the node published (empty before the first)."""
+    return path_poses(recording.paths[-1][1], order, dim) if recording.paths else {}
+
+
+#: The node's update-latency diagnostics (compute time of one iSAM2 update, s).
+LATENCY_QUANTILES = ("p50", "p99", "max")
+
+
+def update_latency(diagnostics: Optional[Dict[str, str]]) -> Dict[str, float]:
+    """``update_latency_{p50,p99,max}_s`` of the node's last diagnostics, as numbers (nan if absent)."""
+    d = diagnostics or {}
+    return {f"update_latency_{q}_s": float(d.get(f"update_latency_{q}_s", "nan")) for q in LATENCY_QUANTILES}
+
+
 def play_bag(domain: int, bag: Path, log_path: Path) -> subprocess.Popen:
     """`play_bag BAG --as-fast-as-possible` (edge topics only) on ``domain``, once the node listens."""
     exe = executable("play_bag")
