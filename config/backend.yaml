@@ -90,3 +90,5 @@
       retest_ratio: 0.5
       # [ro] RRR intra test odometry: composed (first order, checked) | full (paper)
       intra_odometry: "composed"
+      # [ro] RRR: at a flush also solve the final graph from the odometry guess, as RRR's batch solve does, and keep the lower error (isam2.final_restart for this mode)
+      final_restart: true

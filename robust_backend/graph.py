@@ -97,7 +97,8 @@ class BackendSettings:
     # solvers start (poses composed along odometry, SC's switches at 1), and keep the solution of
     # lower objective. The incremental order of arrival can settle in another local minimum:
     # RingCity SC 1.846 m (objective 110.301) incremental, 1.82 m (110.228) from odometry.
-    # Off by default: it costs a second converged solve at every flush.
+    # Off by default: it costs a second converged solve at every flush (RRR asks for it itself,
+    # rrr.final_restart: RobustMode.final_restart).
     final_restart: bool = False
     prior_sigma: float = 1e-4  # the first keyframe is anchored at the origin
     max_refresh_rounds: int = 5  # for modes that swap factors after an update (MM)
@@ -315,7 +316,7 @@ class Backend:
         start = time.perf_counter()
         faults = len(self.faults)
         done = self._converge()
-        if self.settings.final_restart:
+        if self.settings.final_restart or self.mode.final_restart:
             done += self._restart_from_odometry()
         self.final_passes = done
         self._relinearized_at = self.updates

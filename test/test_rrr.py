@@ -113,7 +113,7 @@ def test_window_derived_from_the_two_rates_as_rrr_documents():
 @pytest.mark.parametrize("params", [
     {"rrr.place_recognition_rate": 0}, {"rrr.odometry_rate": -1}, {"rrr.chi2_quantile": 1.0},
     {"rrr.cluster_window": 2.5}, {"rrr.max_solves_per_update": 0}, {"rrr.windw": 3},
-    {"rrr.joint_test": "maybe"},
+    {"rrr.joint_test": "maybe"}, {"rrr.final_restart": "maybe"},
 ])
 def test_bad_parameters_are_refused(params):
     with pytest.raises(ValueError):
@@ -197,6 +197,24 @@ def test_revoked_cluster_is_removed_from_the_isam2_graph():
     assert (44, 2) not in lc_factor_keys(backend)
     assert sorted(lc_factor_keys(backend)) == sorted(true)
     assert all(backend.decisions[i].accepted for i in backend.loop_closures if i != bad)
+    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+
+
+@pytest.mark.parametrize("restart", [True, False, "false"])
+def test_flush_solves_rrr_graph_again_from_odometry_unless_told_not_to(restart):
+    """rrr.final_restart (default true): at the flush the final graph is also solved from the
+    odometry guess, as the published batch RRR solves it, and the lower error is kept."""
+    false_link = [(44, 2)]
+    true = [(50 + i, 10 + i) for i in range(20)]
+    ds = world(75, true, false_link, gtsam.Pose2(0.9, 0.45, 0.0))
+    params = {"rrr.cluster_window": 3} if restart is True else {"rrr.cluster_window": 3, "rrr.final_restart": restart}
+    backend, _, _ = run(ds, params)
+    assert backend.mode.stats["revoked"] == 1  # the estimate was bent and straightened on the way
+    if restart is True:
+        kept, from_odometry = backend.restart_objective
+        assert backend.objective() == pytest.approx(min(kept, from_odometry), rel=1e-9)
+    else:
+        assert backend.restart_objective is None
     assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
 
 

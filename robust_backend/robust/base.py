@@ -85,6 +85,9 @@ class RobustMode(abc.ABC):
     # True when a decision can change without the loop closure being touched (SC's switch
     # moves with the estimate); the graph then re-decides every loop closure after an update.
     decisions_follow_estimate: bool = False
+    # True when the graph should also solve the final graph from the odometry guess at a flush
+    # and keep the lower objective (as BackendSettings.final_restart does for every mode).
+    final_restart: bool = False
 
     def __init__(self, dim: int, params: Mapping[str, Any] | None = None) -> None:
         self.dim = dim

@@ -29,6 +29,16 @@ def number(key: str, value: Any, low: Optional[float] = None, high: Optional[flo
     return x
 
 
+def boolean(key: str, value: Any) -> bool:
+    """A bool; ``true`` / ``false`` (any case) as text too (a YAML file or a --param string)."""
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "false"):
+        return text == "true"
+    raise ValueError(f"parameter {key}: expected true or false, got {value!r}")
+
+
 def choice(key: str, value: Any, options: Sequence[str]) -> str:
     text = str(value).strip().lower()
     if text not in options:

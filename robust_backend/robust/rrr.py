@@ -89,6 +89,7 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
     "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_solve
+    "rrr.final_restart": True,  # the final graph also solved from odometry, as RRR's batch solve: see RRRMode
 }
 
 #: The README's parameter table (parameters.py reads it).
@@ -104,6 +105,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "rrr.max_solves_per_update": "RRR: joint solves per update (bounds the work)",
     "rrr.retest_ratio": "RRR: a rejected cluster is re-tested once its chi2 at the estimate fell below this share",
     "rrr.intra_odometry": "RRR intra test odometry: composed (first order, checked) | full (paper)",
+    "rrr.final_restart": "RRR: at a flush also solve the final graph from the odometry guess, as RRR's batch "
+                         "solve does, and keep the lower error (isam2.final_restart for this mode)",
 }
 
 
@@ -126,6 +129,7 @@ _VALIDATORS = {
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
     "rrr.intra_odometry": lambda k, v: P.choice(k, v, INTRA_ODOMETRY),
+    "rrr.final_restart": P.boolean,
 }
 
 
@@ -301,6 +305,11 @@ class RRRMode(RobustMode):
         super().__init__(dim, params)
         cfg = P.read("rrr", params, DEFAULTS, _VALIDATORS)
         self.config = cfg
+        # RRR's graph is plain Gaussian, so of two solutions of it the lower error is the better one;
+        # the published RRR solves its final graph in batch from odometry, while the live iSAM2
+        # estimate, bent by every accept and revoke on the way, can sit in another basin:
+        # City10000 + 1000 random, 8.60 m (error 27174) incremental, 2.31 m from odometry
+        self.final_restart = cfg["rrr.final_restart"]
         window = cfg["rrr.cluster_window"]
         if window < 0:
             window = cluster_window(cfg["rrr.odometry_rate"], cfg["rrr.place_recognition_rate"])
