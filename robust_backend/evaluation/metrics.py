@@ -39,6 +39,20 @@ def aligned_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
     return ids, est, gt
 
 
+def ate_statistics(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]) -> Dict[str, float]:
+    """RMSE, mean and median of the xy position errors after the optimal rigid alignment.
+
+    Why the mean too: on the real sets the paper's Table III comes from the Rawseeds toolkit's
+    get_ATE (its Fig. 2), and RRR's 41 Bicocca results here reproduce the paper's mean / median /
+    max (1.64 / 1.10 / 2.96 m) as the mean error (1.643 / 1.108 / 2.964), not as RMSE (1.793 /
+    1.182 / 3.359): benchmarks/ate_statistics.py."""
+    ids, est, gt = aligned_xy(estimate, ground_truth)
+    if not ids:
+        return {"rmse_m": math.nan, "mean_m": math.nan, "median_m": math.nan}
+    err = np.linalg.norm(est - gt, axis=1)
+    return {"rmse_m": float(np.sqrt(np.mean(err ** 2))), "mean_m": float(np.mean(err)), "median_m": float(np.median(err))}
+
+
 def _align(est: np.ndarray, gt: np.ndarray, estimate, ground_truth, ids) -> np.ndarray:
     first = estimate[ids[0]]
     if isinstance(first, gtsam.Pose3):
