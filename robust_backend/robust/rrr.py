@@ -308,7 +308,7 @@ class RRRMode(RobustMode):
         # RRR's graph is plain Gaussian, so of two solutions of it the lower error is the better one;
         # the published RRR solves its final graph in batch from odometry, while the live iSAM2
         # estimate, bent by every accept and revoke on the way, can sit in another basin:
-        # City10000 + 1000 random, 8.60 m (error 27174) incremental, 2.31 m from odometry
+        # City10000 + 1000 random, 8.60 m (error 27174) incremental, 2.23 m with the restart
         self.final_restart = cfg["rrr.final_restart"]
         window = cfg["rrr.cluster_window"]
         if window < 0:
