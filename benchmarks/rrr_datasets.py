@@ -5,8 +5,12 @@ below), so each writes the same JSON record `evaluate --json` does (into ``--rec
 given). Prints one JSON object with the per-trial numbers and the summaries the paper reports:
 
     {"params": {...}, "trials": {"bovisa04": {...}, ...},
-     "summary": {"bovisa04_rmse_m": .., "bovisa06_rmse_m": .., "bicocca_mean_rmse_m": ..,
-                 "bicocca_median_rmse_m": .., "ring_accepted": .., "ringcity_true_rejected": ..}}
+     "summary": {"bovisa04_rmse_m": .., "bovisa04_ate_mean_m": .., ..., "bicocca_mean_rmse_m": ..,
+                 "bicocca_median_rmse_m": .., "bicocca_mean_ate_mean_m": .., ..., "ring_accepted": ..,
+                 "ringcity_true_rejected": ..}}
+
+``ate_mean_m`` is the mean of the aligned errors, the statistic the paper's real-set numbers are
+(Rawseeds get_ATE; metrics.ate_statistics); ``rmse_m`` their RMS.
 
     python benchmarks/rrr_datasets.py [--sets bovisa bicocca ring ringcity] [--records DIR]
                                       [--bicocca 0.000 0.500 ...] [--param rrr.KEY=VALUE ...]
@@ -72,7 +76,7 @@ def main(argv=None) -> int:
     trials: Dict[str, Dict] = {}
     for dataset in todo:
         r = trial(dataset, args.param, records)
-        trials[dataset] = {k: r[k] for k in ("rmse_m", "accepted", "rejected", "loop_closures", "true_rejected",
+        trials[dataset] = {k: r.get(k) for k in ("rmse_m", "ate_mean_m", "accepted", "rejected", "loop_closures", "true_rejected",
                                              "time_s", "max_update_s", "updates", "params")}
         print(f"{dataset}: RMSE {r['rmse_m']:.3f} m, accepted {r['accepted']}/{r['loop_closures']}, "
               f"{r['time_s']:.1f} s", file=sys.stderr, flush=True)
@@ -81,12 +85,15 @@ def main(argv=None) -> int:
     for run in ("bovisa04", "bovisa06"):
         if run in trials:
             summary[f"{run}_rmse_m"] = round(trials[run]["rmse_m"], 3)
-    bicocca = [t["rmse_m"] for d, t in trials.items() if d.startswith("bicocca/")]
+            summary[f"{run}_ate_mean_m"] = round(trials[run]["ate_mean_m"], 3)
+    bicocca = [t for d, t in trials.items() if d.startswith("bicocca/")]
     if bicocca:
         summary["bicocca_trials"] = len(bicocca)
-        summary["bicocca_mean_rmse_m"] = round(statistics.mean(bicocca), 3)
-        summary["bicocca_median_rmse_m"] = round(statistics.median(bicocca), 3)
-        summary["bicocca_max_rmse_m"] = round(max(bicocca), 3)
+        for stat in ("rmse_m", "ate_mean_m"):  # the paper's numbers are the mean error (metrics.ate_statistics)
+            values = [t[stat] for t in bicocca]
+            summary[f"bicocca_mean_{stat}"] = round(statistics.mean(values), 3)
+            summary[f"bicocca_median_{stat}"] = round(statistics.median(values), 3)
+            summary[f"bicocca_max_{stat}"] = round(max(values), 3)
     if "ring" in trials:
         summary["ring_accepted"] = trials["ring"]["accepted"]
         summary["ring_rmse_m"] = round(trials["ring"]["rmse_m"], 3)

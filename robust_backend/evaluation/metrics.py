@@ -45,7 +45,7 @@ def ate_statistics(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose
     Why the mean too: on the real sets the paper's Table III comes from the Rawseeds toolkit's
     get_ATE (its Fig. 2), and RRR's 41 Bicocca results here reproduce the paper's mean / median /
     max (1.64 / 1.10 / 2.96 m) as the mean error (1.643 / 1.108 / 2.964), not as RMSE (1.793 /
-    1.182 / 3.359): benchmarks/ate_statistics.py."""
+    1.182 / 3.359): ``ate_mean_m`` of `evaluate --json`, benchmarks/rrr_datasets.py."""
     ids, est, gt = aligned_xy(estimate, ground_truth)
     if not ids:
         return {"rmse_m": math.nan, "mean_m": math.nan, "median_m": math.nan}

@@ -9,7 +9,7 @@ from ..edges import EdgeKind, Pose
 from ..graph import Backend, BackendSettings
 from ..robust import State, make_mode
 from ..datasets.stream import Stream
-from .metrics import max_f_scores, precision_recall, rmse_xy
+from .metrics import ate_statistics, max_f_scores, precision_recall, rmse_xy
 
 # Modes whose weights are continuous: precision/recall at the max-F threshold, as the paper.
 CONTINUOUS_WEIGHT_MODES = {"sc"}
@@ -37,6 +37,7 @@ class TrialResult:
     updates: int = 0
     max_update_s: float = 0.0
     final_passes: int = 0  # full relinearisations at the end (BackendSettings.final_relinearizations)
+    ate_mean_m: Optional[float] = None  # real sets (aligned): mean of the aligned xy errors, the paper's get_ATE
     dim: int = 2
     group_size: int = 0
     params: Dict[str, Any] = field(default_factory=dict)
@@ -100,6 +101,7 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
     else:
         scores = precision_recall(rejected, false)
     rmse = rmse_xy(poses, ground_truth, align=align) if ground_truth else float("nan")
+    ate_mean = ate_statistics(poses, ground_truth)["mean_m"] if ground_truth and align else None
     label = dict(label or {})
     result = TrialResult(
         dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),
@@ -108,6 +110,6 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         accepted=len(accepted), rejected=len(rejected), time_s=elapsed,
         false_accepted=len(accepted & false), true_rejected=len(rejected - false),
         updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
-        final_passes=backend.final_passes,
+        final_passes=backend.final_passes, ate_mean_m=ate_mean,
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
     return TrialOutput(result, poses, backend, {k: k in accepted for k in weights})
