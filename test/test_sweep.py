@@ -257,6 +257,26 @@ def test_report_tables_and_plots(pool_results, tmp_path):
     assert "![rmse_boxplot_synthetic_grid](rmse_boxplot_synthetic_grid.png)" in md
 
 
+def test_real_sets_get_their_mean_aligned_error_beside_the_paper(pool_results, tmp_path):
+    """Bicocca rows (3 variants here) are summed up by each trial's mean aligned error too, the
+    statistic of the paper's numbers there; rows without it (synthetic) get no such table row."""
+    base = next(r for r in sweep.read_results(pool_results) if r["mode"] == "dcs" and r["outliers"] == 0)
+    records = []
+    for name, rmse, mean in (("bicocca/0.100", 1.9, 1.5), ("bicocca/0.200", 1.2, 1.1), ("bicocca/0.300", 3.4, 2.9)):
+        r = dict(base, dataset=name, mode="rrr", rmse_m=rmse, ate_mean_m=mean)
+        r["key"] = sweep.make_key(name, "rrr", r["policy"], 0, r["seed"]).id
+        records.append(sweep.canonical_line(r))
+    path = tmp_path / "bicocca.jsonl"
+    path.write_text(pool_results.read_text() + "\n".join(records) + "\n")
+    report.report(path, tmp_path)
+    t3 = (tmp_path / "table_iii.md").read_text()
+    rmse_part, mean_part = t3.split("## Table III, real sets: mean aligned error")
+    assert "| Bicocca | **rrr** ★ | 3 | 1.90 | **2.17** | 3.40 |" in rmse_part
+    assert "| Bicocca | rrr | 3 | 1.50 | 1.83 | 2.90 | 1.1 | 1.64 | 2.96 |" in mean_part
+    assert "synthetic_ring" not in mean_part
+    assert "mean aligned error" in (tmp_path / "report.md").read_text()
+
+
 def test_consistent_outliers_are_the_ones_that_agree_with_the_ground_truth():
     """An injected edge equal to the true relative pose is consistent (no back-end can reject it
     for a reason), one 3 m off is not; the recall ceiling of a record follows."""

@@ -1,6 +1,7 @@
 """Tables and plots from a sweep's JSONL, shaped like the paper's Table III / IV and Figs. 2-4, 6.
 
-``report(results, out_dir)`` writes ``table_iii.md``, ``table_iv.md``, ``report.md`` (both tables,
+``report(results, out_dir)`` writes ``table_iii.md`` (with the real sets' mean aligned error
+beside their RMSE), ``table_iv.md``, ``report.md`` (both tables,
 the median-RMSE breakdown and the plots) and PNGs. The paper's numbers
 (:mod:`.paper_numbers`) stand in columns beside ours.
 
@@ -79,6 +80,8 @@ class Cell:
     failed: int = 0  # trials that raised (``error`` in the record); in ``trials``, not in the RMSE
     accepted: float = math.nan  # mean accepted loop closures (of ``closures``), trials as they are
     closures: float = math.nan
+    # median / mean / max over trials of each trial's mean aligned xy error (real sets only)
+    mean_error: Tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
     @property
     def trials_text(self) -> str:
@@ -101,6 +104,7 @@ def cells(records: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, Cell]]:
         noisy = [r for r, _ in rows if r["outliers"] > 0 and not r.get("error")]
         c = Cell(sum(w for _, w in rows), *(_stats(rmse)), float(np.mean(times)) if times else math.nan)
         c.failed = sum(w for r, w in rows if r.get("error"))
+        c.mean_error = _stats(_finite(v for r, w in rows for v in [r.get("ate_mean_m")] * w))
         if noisy:
             c.precision = 100.0 * float(np.mean([r["precision"] for r in noisy]))
             c.recall = 100.0 * float(np.mean([r["recall"] for r in noisy]))
@@ -176,6 +180,35 @@ def table_iii(stats: Mapping[str, Mapping[str, Cell]]) -> str:
                 _f(c.time) if c else "–",
                 _p(p[0]) if p else "", pmean, _p(p[2]) if p else "", _p(p[3]) if p else "",
             ]) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def table_mean_error(stats: Mapping[str, Mapping[str, Cell]]) -> str:
+    """Table III again for the rows scored by the mean aligned error (the real sets): the
+    statistic the paper's numbers of those rows are (the Rawseeds get_ATE; README, Evaluation)."""
+    rows = [(g, m, c) for g in sorted(stats, key=_group_sort) for m, c in sorted(stats[g].items(),
+            key=lambda kv: _mode_sort(kv[0])) if not math.isnan(c.mean_error[1])]
+    if not rows:
+        return ""
+    lines = [
+        "## Table III, real sets: mean aligned error [m] (ours | paper)",
+        "",
+        "Each trial's mean (not RMS) of the xy errors after the alignment to the ground truth "
+        "(`metrics.ate_statistics`): the ATE the paper's get_ATE gives for Bovisa and Bicocca, so the "
+        "paper's columns compare with these.",
+        "",
+        "| dataset | mode | trials | median | mean | max | paper median | paper mean | paper max |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for group, mode, c in rows:
+        p = paper.TABLE_III.get(group, {}).get(mode)
+        median, mean, most = c.mean_error
+        several = c.trials > 1
+        lines.append("| " + " | ".join([
+            group, mode, c.trials_text, _f(median) if several else "–", _f(mean), _f(most) if several else "–",
+            _p(p[0]) if p else "", _p(p[1]) if p else "", _p(p[2]) if p else "",
+        ]) + " |")
     lines.append("")
     return "\n".join(lines)
 
@@ -413,7 +446,8 @@ def report(results_jsonl: os.PathLike | str, out_dir: os.PathLike | str,
     stats = cells(records)
     med = medians_by_outliers(records)
     t3, t4, tb = table_iii(stats), table_iv(stats), table_by_outliers(med)
-    ta, tf = table_accepted(stats), failures(records)
+    ta, tf, tm = table_accepted(stats), failures(records), table_mean_error(stats)
+    t3 = "\n".join(t for t in (t3, tm) if t)
     (out / "table_iii.md").write_text(t3)
     (out / "table_iv.md").write_text(t4)
     plots = plot_boxplots(records, out) + plot_median_vs_outliers(med, out)
