@@ -16,7 +16,7 @@ from robust_backend.evaluation.metrics import rmse_xy
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
 from robust_backend.robust import rrr
-from robust_backend.robust.base import pose_key
+from robust_backend.robust.base import LoopClosure, pose_key
 
 SIDE = 10  # poses per side of a square lap
 ODO_NOISE = (0.005, 0.005, 0.002)
@@ -449,3 +449,46 @@ def test_intra_test_with_composed_odometry_matches_the_full_chain():
         assert [c < mode.link_bound for c in links_c] == [c < mode.link_bound for c in links_f]
         _, _, used = mode._intra_solve(members, "composed")
         assert used == ("full" if set(members) <= set(false) else "composed")
+
+
+def _drifting_circle(n: int, seed: int):
+    """A circle of ``n`` keyframes whose odometry drifts in heading (noise as its information
+    says), and loop closures from the last keyframes back to the first, measured from the truth."""
+    rng = np.random.default_rng(seed)
+    sigma = np.array([0.05, 0.05, 0.02])
+    info = np.diag(1.0 / sigma ** 2)
+    step = gtsam.Pose2(1.0, 0.0, 2.0 * math.pi / n)
+    truth = [gtsam.Pose2()]
+    for _ in range(n - 1):
+        truth.append(truth[-1].compose(step))
+    bias = np.array([0.0, 0.0, 0.0012])  # 0.36 rad over 300 steps: 1 sigma of the chain's heading
+    edges = [Edge(k, k + 1, step.compose(gtsam.Pose2(*(rng.normal(0.0, 1.0, 3) * sigma + bias))), info,
+                  classify(k, k + 1)) for k in range(n - 1)]
+    pairs = [(n - 1 - i, i) for i in range(3)]
+    lcs = [Edge(a, b, truth[a].between(truth[b]), info, classify(a, b)) for a, b in pairs]
+    return edges, lcs
+
+
+def test_intra_test_keeps_a_pose_every_segment_so_a_long_drifting_chain_stays_composed(monkeypatch):
+    # 300 keyframes drifting ~0.35 rad in heading: one composed edge over the whole span has to
+    # turn past COMPOSED_MAX_TURN (solved in full), edges of COMPOSED_SEGMENT keyframes each turn
+    # little and give the full solve's chi2 and decisions over a tenth of its poses
+    edges, lcs = _drifting_circle(300, seed=3)
+    mode = rrr.RRRMode(2, {"rrr.cluster_window": 0})
+    for edge in edges:
+        mode._add_odometry(edge)
+    for i, edge in enumerate(lcs):
+        mode._assign(LoopClosure(i, edge))
+    members = list(range(len(lcs)))
+    drift = abs(mode._dead_reckoning[299].between(mode._dead_reckoning[0]).theta()
+                - gtsam.Pose2(1.0, 0.0, 2.0 * math.pi / 300).theta())
+    assert drift > 0.25  # the heading the chain has to take back
+    full, error_f, _ = mode._intra_solve(members, "full")
+    composed, error_c, used = mode._intra_solve(members, "composed")
+    assert used == "composed" and composed.size() <= full.size() // 5
+    assert 2.0 * error_c == pytest.approx(2.0 * error_f, rel=2e-2)
+    links_c = [2.0 * mode._lc_factor[i].error(composed) for i in members]
+    links_f = [2.0 * mode._lc_factor[i].error(full) for i in members]
+    np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)
+    monkeypatch.setattr(rrr, "COMPOSED_SEGMENT", 10 ** 6)  # one edge between the touched poses
+    assert mode._intra_solve(members, "composed")[2] == "full"
