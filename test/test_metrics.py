@@ -25,7 +25,7 @@ def test_ate_statistics_after_alignment_rmse_mean_and_median():
     assert stats["rmse_m"] == pytest.approx(math.sqrt(5.0), abs=1e-6)
     assert stats["mean_m"] == pytest.approx(2.0, abs=1e-6)
     assert stats["median_m"] == pytest.approx(2.0, abs=1e-6)
-    assert stats["rmse_m"] == pytest.approx(rmse_xy(estimate, truth, align=True), abs=1e-9)
+    assert rmse_xy(estimate, truth, align=True) == pytest.approx(math.sqrt(5.0), abs=1e-6)
     assert rmse_xy(estimate, truth, align=False) > 5.0  # unaligned, the frame counts
 
 

@@ -18,13 +18,13 @@ def rmse_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], alig
     ``align=True``: ATE after the optimal rigid alignment of the estimate onto the ground truth
     (real sets), computed with gtsam's Pose2.Align (Pose3.Align in 3D) on the positions.
     """
+    if align:
+        return ate_statistics(estimate, ground_truth)["rmse_m"]
     ids = sorted(set(estimate) & set(ground_truth))
     if not ids:
         return math.nan
     est = np.array([pose_xy(estimate[i]) for i in ids])
     gt = np.array([pose_xy(ground_truth[i]) for i in ids])
-    if align and len(ids) >= 2:
-        est = _align(est, gt, estimate, ground_truth, ids)
     return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
 
 
