@@ -100,8 +100,12 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         scores = max_f_scores(weights, false)
     else:
         scores = precision_recall(rejected, false)
-    rmse = rmse_xy(poses, ground_truth, align=align) if ground_truth else float("nan")
-    ate_mean = ate_statistics(poses, ground_truth)["mean_m"] if ground_truth and align else None
+    ate_mean = None
+    if ground_truth and align:  # one alignment for both statistics
+        ate = ate_statistics(poses, ground_truth)
+        rmse, ate_mean = ate["rmse_m"], ate["mean_m"]
+    else:
+        rmse = rmse_xy(poses, ground_truth) if ground_truth else float("nan")
     label = dict(label or {})
     result = TrialResult(
         dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),

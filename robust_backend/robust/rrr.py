@@ -584,8 +584,9 @@ class RRRMode(RobustMode):
 
         ``how`` = ``full``: every pose of the span and every odometry edge, as RRR solves it.
         ``composed``: only the poses the links touch, the span's ends and one every
-        ``COMPOSED_SEGMENT`` keyframes; the odometry between two of them is one edge, composed along the chain with its covariance propagated to first
-        order (:meth:`_composed`): the full problem with the untouched poses marginalised out,
+        ``COMPOSED_SEGMENT`` keyframes; the odometry between two of them is one edge, composed
+        along the chain with its covariance propagated to first order (:meth:`_composed`): the
+        full problem with the other poses marginalised out,
         exact for the problem linearised at dead reckoning, where the test starts. The solve
         shrinks from the span (City10000: thousands of poses) to a tenth of it. The solution is
         kept only when every composed edge stayed within its own noise (chi2 under one edge's
@@ -607,7 +608,8 @@ class RRRMode(RobustMode):
         return result, error, "full"
 
     def _composed_problem(self, members: Sequence[int], lo: int, hi: int):
-        """The intra problem over the poses the links touch (see _intra_solve): graph, start
+        """The intra problem over the poses the links touch and the segment poses (see
+        _intra_solve): graph, start
         values, and the composed odometry edges in it."""
         ends = {k for i in members for k in self._ends[i]}
         touched = sorted(ends.union(range(lo, hi, COMPOSED_SEGMENT), (hi,)))
