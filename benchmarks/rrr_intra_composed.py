@@ -21,7 +21,6 @@ from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input
 from robust_backend.evaluation.sweep import PAPER_PARAMS
 from robust_backend.graph import BackendSettings
-from robust_backend.robust.rrr import chi2_quantile
 
 
 def intra_outcome(mode, members, how: str):
@@ -32,14 +31,10 @@ def intra_outcome(mode, members, how: str):
     seconds = time.perf_counter() - start
     if result is None:
         return None, [], "failed", seconds, used
-    total = 2.0 * error
     links = [2.0 * mode._lc_factor[i].error(result) for i in members]
-    bound = chi2_quantile(mode.quantile, mode.dof * (mode._odometry_count() + len(members)) - 1)
-    if total > bound:
-        outcome = "cluster rejected"
-    else:
-        outcome = "".join("1" if c < mode.link_bound else "0" for c in links)
-    return total, links, outcome, seconds, used
+    good = mode.intra_verdict(members, result, error)
+    outcome = "cluster rejected" if good is None else "".join("1" if i in good else "0" for i in members)
+    return 2.0 * error, links, outcome, seconds, used
 
 
 def compare(name: str, args, params) -> dict:

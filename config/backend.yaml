@@ -82,6 +82,10 @@
       joint_iterations: 4
       # [ro] RRR joint test: rrr (paper) | sum | candidates | each (robust/rrr.py)
       joint_test: "rrr"
+      # [ro] RRR: a failed joint test drops the worst cluster (paper) | every incompatible candidate at once
+      joint_drop: "worst"
+      # [ro] RRR: updates between joint tests (1 = every update; more: fewer, larger joint tests)
+      joint_every: 1
       # [ro] RRR: clusters entering a test per update (bounds the work)
       max_clusters_per_update: 10
       # [ro] RRR: joint solves per update (bounds the work)

@@ -492,3 +492,47 @@ def test_intra_test_keeps_a_pose_every_segment_so_a_long_drifting_chain_stays_co
     np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)
     monkeypatch.setattr(rrr, "COMPOSED_SEGMENT", 10 ** 6)  # one edge between the touched poses
     assert mode._intra_solve(members, "composed")[2] == "full"
+
+
+
+def _three_false_singletons(offset, drop: str):
+    """Three false singletons wait with 16 true loop closures for one joint test at the end of the
+    stream (every loop closure its own cluster)."""
+    ds = world(110, A + B, [(95, 52), (100, 61), (90, 25)], gtsam.Pose2(*offset))
+    return run(ds, {"rrr.odometry_rate": 0, "rrr.joint_drop": drop}, update_every=1000)
+
+
+def test_joint_drop_incompatible_drops_every_incompatible_candidate_of_a_failed_solve_at_once():
+    # RRR (joint_drop worst) drops one cluster per failed solve; the option drops every candidate
+    # without a link within the per-link bound at once: fewer solves, the same decisions here
+    solves = {}
+    for drop in ("worst", "incompatible"):
+        backend, false, _ = _three_false_singletons((0.6, 0.3, 0.0), drop)
+        solves[drop] = backend.mode.stats["joint_solves"]
+        for index, decision in backend.decisions.items():
+            assert decision.accepted == (index not in false), (drop, index)
+        assert sorted(lc_factor_keys(backend)) == sorted(A + B)
+    assert solves["incompatible"] < solves["worst"]
+
+
+def test_joint_drop_incompatible_rejects_false_links_that_pass_once_the_worst_is_gone():
+    # 0.4 m off: after RRR drops the worst, the other two false links pass the second solve (and
+    # are accepted); dropping all three incompatible ones at the first failure keeps them out
+    backend, false, _ = _three_false_singletons((0.4, 0.2, 0.0), "incompatible")
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), index
+    assert sorted(lc_factor_keys(backend)) == sorted(A + B)
+
+
+def test_joint_every_runs_fewer_larger_joint_tests():
+    # every loop closure its own cluster, an update every 4 keyframes: RRR joint-tests what closed
+    # in each update; rrr.joint_every = 3 lets three updates' candidates wait and go in one test
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    solves = {}
+    for every in (1, 3):
+        backend, false, _ = run(ds, {"rrr.odometry_rate": 0, "rrr.joint_every": every})
+        solves[every] = backend.mode.stats["joint_solves"]
+    assert solves[3] < solves[1]
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), index
+    assert sorted(lc_factor_keys(backend)) == sorted(A + B)

@@ -74,6 +74,9 @@ JOINT_TESTS = ("rrr", "sum", "candidates", "each")
 #: How the intra-cluster test holds the odometry between the poses its links touch.
 INTRA_ODOMETRY = ("composed", "full")
 
+#: What a failed joint test drops before the next solve (``rrr.joint_drop``, RRRMode._inter).
+JOINT_DROPS = ("worst", "incompatible")
+
 #: A composed odometry edge that turns more than this (rad) in the intra solve, or whose chi2
 #: passes the bound of one edge, sends the test to the full chain (RRRMode._intra_solve).
 COMPOSED_MAX_TURN = 0.2
@@ -94,6 +97,8 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.intra_iterations": 4,  # Gauss-Newton iterations of the intra-cluster solve
     "rrr.joint_iterations": 4,  # ... of the inter-cluster (joint) solve
     "rrr.joint_test": "rrr",  # rrr | sum | candidates | each: see RRRMode._joint
+    "rrr.joint_drop": "worst",  # worst (paper) | incompatible: see RRRMode._inter
+    "rrr.joint_every": 1,  # updates between joint tests (1: every update, as RRR): see RRRMode._work
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
@@ -110,6 +115,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "rrr.intra_iterations": "RRR: Gauss-Newton iterations of the intra-cluster solve",
     "rrr.joint_iterations": "RRR: Gauss-Newton iterations of the joint (inter-cluster) solve",
     "rrr.joint_test": "RRR joint test: rrr (paper) | sum | candidates | each (robust/rrr.py)",
+    "rrr.joint_drop": "RRR: a failed joint test drops the worst cluster (paper) | every incompatible candidate at once",
+    "rrr.joint_every": "RRR: updates between joint tests (1 = every update; more: fewer, larger joint tests)",
     "rrr.max_clusters_per_update": "RRR: clusters entering a test per update (bounds the work)",
     "rrr.max_solves_per_update": "RRR: joint solves per update (bounds the work)",
     "rrr.retest_ratio": "RRR: a rejected cluster is re-tested once its chi2 at the estimate fell below this share",
@@ -134,6 +141,8 @@ _VALIDATORS = {
     "rrr.intra_iterations": lambda k, v: _integer(k, v, 1),
     "rrr.joint_iterations": lambda k, v: _integer(k, v, 1),
     "rrr.joint_test": lambda k, v: P.choice(k, v, JOINT_TESTS),
+    "rrr.joint_drop": lambda k, v: P.choice(k, v, JOINT_DROPS),
+    "rrr.joint_every": lambda k, v: _integer(k, v, 1),
     "rrr.max_clusters_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
@@ -356,6 +365,7 @@ class RRRMode(RobustMode):
         self._in_graph: set = set()
         self._changed: set = set()  # loop closures whose state changed since the last selection
         self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
+        self._updates = 0  # select() calls (rrr.joint_every)
         self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "joint_solves": 0, "revoked": 0,
                                       "recovered": 0}
 
@@ -538,7 +548,12 @@ class RRRMode(RobustMode):
         while self._closed and tested < budget:
             self._intra(self.clusters[self._closed.pop(0)])
             tested += 1
+        self._updates += 1
+        every = self.config["rrr.joint_every"]
+        if self._updates % every:  # not this update's turn: the candidates wait
+            return self._selection(accepted_before)
         if bounded:
+            budget *= every
             group, self._candidates = self._candidates[:budget], self._candidates[budget:]
         else:
             group, self._candidates = self._candidates, []
@@ -555,28 +570,30 @@ class RRRMode(RobustMode):
         self.stats["intra_tests"] += 1
         members = cluster.members
         result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
-        if result is None:
+        good = self.intra_verdict(members, result, error)
+        if not good:
             self._kill(cluster)
             return
-        total = 2.0 * error
-        edges = self._odometry_count() + len(members)  # RRR: every odometry edge + the cluster
-        if total > chi2_quantile(self.quantile, self.dof * edges - 1):
-            self._kill(cluster)
-            return
+        cluster.good = good
         for i in members:
-            if 2.0 * self._lc_factor[i].error(result) < self.link_bound:
-                cluster.good.append(i)
-            else:
+            if i not in good:
                 self._set(i, State.REJECTED)
-        if not cluster.good:
-            self._kill(cluster)
-            return
         cluster.span = self._span(cluster.good)
         cluster.links = gtsam.NonlinearFactorGraph()
         for i in cluster.good:
             cluster.links.add(self._lc_factor[i])
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
+
+    def intra_verdict(self, members: Sequence[int], result: Optional[gtsam.Values], error: float) -> Optional[List[int]]:
+        """The intra test's decision on a cluster's solve: None when the whole cluster fails (no
+        solution, or its total chi2 over the bound), else its links within the per-link bound."""
+        if result is None:
+            return None
+        edges = self._odometry_count() + len(members)  # RRR: every odometry edge + the cluster
+        if 2.0 * error > chi2_quantile(self.quantile, self.dof * edges - 1):
+            return None
+        return [i for i in members if 2.0 * self._lc_factor[i].error(result) < self.link_bound]
 
     def _intra_solve(self, members: Sequence[int], how: str) -> Tuple[Optional[gtsam.Values], float, str]:
         """Solve the intra test's problem (odometry over the cluster's span + its links, from dead
@@ -602,8 +619,7 @@ class RRRMode(RobustMode):
                 self.stats["intra_composed"] += 1
                 return result, error, "composed"
         graph = self._chain(lo, hi, self._dead_reckoning[lo])
-        for i in members:
-            graph.add(self._lc_factor[i])
+        self._add_links(graph, members)
         result, error = self._solve(graph, self._subset(self._dr_values, [(lo, hi)]), iterations)
         return result, error, "full"
 
@@ -625,9 +641,13 @@ class RRRMode(RobustMode):
                 composed.append(self._composed(a, b))
                 graph.add(composed[-1])
             values.insert(self._keys[b], self._dead_reckoning[b])
+        self._add_links(graph, members)
+        return graph, values, composed
+
+    def _add_links(self, graph: gtsam.NonlinearFactorGraph, members: Sequence[int]) -> None:
+        """The loop closures' factors into a test's graph."""
         for i in members:
             graph.add(self._lc_factor[i])
-        return graph, values, composed
 
     def _bent(self, factor: gtsam.NonlinearFactor, result: gtsam.Values) -> bool:
         """Whether a composed edge bent too far in ``result`` for its linearisation (_intra_solve):
@@ -702,6 +722,12 @@ class RRRMode(RobustMode):
                 for cid in candidates:
                     self._accept(self.clusters[cid])
                 return []
+            incompatible = self._incompatible(result, candidates)
+            if len(incompatible) > 1 and self.config["rrr.joint_drop"] == "incompatible":
+                for cid in incompatible:
+                    candidates.remove(cid)
+                    self._reject(self.clusters[cid])
+                continue
             worst = self._worst(result, candidates)
             if worst in candidates:
                 candidates.remove(worst)
@@ -710,6 +736,19 @@ class RRRMode(RobustMode):
                 self._revoke(self.clusters[worst], estimate)
         return []
 
+    def _incompatible(self, result: JointResult, candidates: List[int]) -> List[int]:
+        """Candidates without a link within the per-link bound in the joint solve (RRR's candidate
+        condition; ``rrr.joint_test`` = ``rrr`` only, the other tests have no such condition).
+
+        RRR drops them one per solve, the worst first, since the worst can be what bent the others
+        out of their bounds. ``rrr.joint_drop`` = ``incompatible`` drops them all at once: one solve
+        instead of one per such candidate, at the risk of rejecting a good cluster that only looked
+        incompatible beside an outlier (it is re-tested once the accepted set has changed and the
+        estimate has come closer to it, as any rejected cluster)."""
+        if self.config["rrr.joint_test"] != "rrr":
+            return []
+        return [c for c in candidates if result.best_link[c] >= self.link_bound]
+
     def _worst(self, result: JointResult, candidates: List[int]) -> int:
         """The cluster with the worst consistency index (its chi2 over its own bound).
 
@@ -717,12 +756,11 @@ class RRRMode(RobustMode):
         the worst of all, breaks its own bound, and the candidates in its piece of the graph hold
         more links than it does: more evidence against it than for it."""
         index = {cid: result.errors[cid] / self._set_bound(result.links[cid]) for cid in result.errors}
-        if self.config["rrr.joint_test"] == "rrr":
-            # RRR's candidates are the clusters with a link within the per-link bound: one without
-            # any is the first to go
-            incompatible = [c for c in candidates if result.best_link[c] >= self.link_bound]
-            if incompatible:
-                return max(incompatible, key=index.__getitem__)
+        # RRR's candidates are the clusters with a link within the per-link bound: one without any
+        # is the first to go
+        incompatible = self._incompatible(result, candidates)
+        if incompatible:
+            return max(incompatible, key=index.__getitem__)
         worst = max(index, key=index.__getitem__)
         if worst not in candidates and index[worst] > 1.0:
             piece = result.piece[worst]
