@@ -23,6 +23,10 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   tested again. The worst may be an already accepted cluster (it is then revoked, "reversing",
   and its factors leave iSAM2 through factor removal); rejected clusters are tested again once
   the accepted set has changed and the live estimate has moved towards them ("recovering").
+* two options that are not RRR's, for fewer joint solves (on City10000 they are half of RRR's
+  time, README "Speed of the modes"): ``rrr.joint_drop`` = ``incompatible`` drops every candidate
+  without a link within the per-link bound at once where RRR drops one cluster per failed solve;
+  ``rrr.joint_every`` = N joint-tests every N-th update, so fewer and larger groups.
 
 Bounded work per update (the stream never waits for a backlog): at most
 ``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
