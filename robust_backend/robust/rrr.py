@@ -26,7 +26,8 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
 * two options that are not RRR's, for fewer joint solves (on City10000 they are half of RRR's
   time, README "Speed of the modes"): ``rrr.joint_drop`` = ``incompatible`` drops every candidate
   without a link within the per-link bound at once where RRR drops one cluster per failed solve;
-  ``rrr.joint_every`` = N joint-tests every N-th update, so fewer and larger groups.
+  ``rrr.joint_every`` = N joint-tests every N-th update, so fewer and larger groups (up to N times
+  ``rrr.max_clusters_per_update`` candidates; the solves per update stay bounded).
 
 Bounded work per update (the stream never waits for a backlog): at most
 ``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
@@ -584,8 +585,7 @@ class RRRMode(RobustMode):
                 self._set(i, State.REJECTED)
         cluster.span = self._span(cluster.good)
         cluster.links = gtsam.NonlinearFactorGraph()
-        for i in cluster.good:
-            cluster.links.add(self._lc_factor[i])
+        self._add_links(cluster.links, good)
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
 
