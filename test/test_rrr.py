@@ -494,7 +494,6 @@ def test_intra_test_keeps_a_pose_every_segment_so_a_long_drifting_chain_stays_co
     assert mode._intra_solve(members, "composed")[2] == "full"
 
 
-
 def _three_false_singletons(offset, drop: str):
     """Three false singletons wait with 16 true loop closures for one joint test at the end of the
     stream (every loop closure its own cluster)."""
