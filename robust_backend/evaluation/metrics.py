@@ -20,20 +20,24 @@ def rmse_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], alig
     """
     if align:
         return ate_statistics(estimate, ground_truth)["rmse_m"]
-    ids = sorted(set(estimate) & set(ground_truth))
+    ids, est, gt = _shared_xy(estimate, ground_truth)
     if not ids:
         return math.nan
-    est = np.array([pose_xy(estimate[i]) for i in ids])
-    gt = np.array([pose_xy(ground_truth[i]) for i in ids])
     return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
+
+
+def _shared_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
+    """(ids, estimate xy, ground truth xy) over the keyframes both have, in id order."""
+    ids = sorted(set(estimate) & set(ground_truth))
+    est = np.array([pose_xy(estimate[i]) for i in ids]).reshape(-1, 2)
+    gt = np.array([pose_xy(ground_truth[i]) for i in ids]).reshape(-1, 2)
+    return ids, est, gt
 
 
 def aligned_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
     """(ids, estimate xy aligned onto the ground truth, ground truth xy) over the shared
     keyframes: the trajectory :func:`rmse_xy` scores with ``align=True``, for plots."""
-    ids = sorted(set(estimate) & set(ground_truth))
-    est = np.array([pose_xy(estimate[i]) for i in ids]).reshape(-1, 2)
-    gt = np.array([pose_xy(ground_truth[i]) for i in ids]).reshape(-1, 2)
+    ids, est, gt = _shared_xy(estimate, ground_truth)
     if len(ids) >= 2:
         est = _align(est, gt, estimate, ground_truth, ids)
     return ids, est, gt

@@ -397,7 +397,7 @@ class RRRMode(RobustMode):
             if self._round.group:    # untested candidates wait, as over-budget ones do
                 self._candidates = self._round.group + self._candidates
             self._round = None
-        return self._work(view, bounded=True)
+        return self._work(view)
 
     def finish(self, view: GraphView) -> Selection:
         """End of the stream: close every open cluster and run the backlog in bounded slices (module
@@ -419,11 +419,7 @@ class RRRMode(RobustMode):
         (once none is left) the round's joint test, ``rrr.max_solves_per_update`` solves at a time."""
         round_ = self._round
         accepted_before = set(self._accepted)
-        budget = self.config["rrr.max_clusters_per_update"]
-        tested = 0
-        while self._closed and tested < budget:
-            self._intra(self.clusters[self._closed.pop(0)])
-            tested += 1
+        self._intra_closed(self.config["rrr.max_clusters_per_update"])
         if not self._closed:
             if round_.group is None:
                 group, self._candidates = self._candidates, []
@@ -545,30 +541,30 @@ class RRRMode(RobustMode):
         self._open = still_open
 
     # ---------------------------------------------------------------------------- the tests
-    def _work(self, view: GraphView, bounded: bool) -> Selection:
-        """Intra-test closed clusters, then joint-test the candidates; returns what changed."""
+    def _work(self, view: GraphView) -> Selection:
+        """One update's bounded work (module doc): intra-test closed clusters, then (every
+        ``rrr.joint_every``-th update) joint-test the candidates; returns what changed."""
         accepted_before = set(self._accepted)
-        budget = self.config["rrr.max_clusters_per_update"] if bounded else math.inf
-        tested = 0
-        while self._closed and tested < budget:
-            self._intra(self.clusters[self._closed.pop(0)])
-            tested += 1
+        budget = self.config["rrr.max_clusters_per_update"]
+        self._intra_closed(budget)
         self._updates += 1
         every = self.config["rrr.joint_every"]
         if self._updates % every:  # not this update's turn: the candidates wait
             return self._selection(accepted_before)
-        if bounded:
-            budget *= every
-            group, self._candidates = self._candidates[:budget], self._candidates[budget:]
-        else:
-            group, self._candidates = self._candidates, []
+        budget *= every
+        group, self._candidates = self._candidates[:budget], self._candidates[budget:]
         if len(group) < budget:
             group.extend(self._recoverable(view.estimate, budget - len(group)))
         if group:
             self._prepare(group, view.estimate)
-            leftover = self._inter(group, view.estimate, self.config["rrr.max_solves_per_update"] if bounded else math.inf)
+            leftover = self._inter(group, view.estimate, self.config["rrr.max_solves_per_update"])
             self._candidates = leftover + self._candidates
         return self._selection(accepted_before)
+
+    def _intra_closed(self, budget: int) -> None:
+        """Intra-test up to ``budget`` closed clusters, oldest first."""
+        for _ in range(min(budget, len(self._closed))):
+            self._intra(self.clusters[self._closed.pop(0)])
 
     def _intra(self, cluster: Cluster) -> None:
         """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
@@ -726,19 +722,22 @@ class RRRMode(RobustMode):
                 for cid in candidates:
                     self._accept(self.clusters[cid])
                 return []
-            incompatible = self._incompatible(result, candidates)
-            if len(incompatible) > 1 and self.config["rrr.joint_drop"] == "incompatible":
-                for cid in incompatible:
+            for cid in self._dropped(result, candidates):
+                if cid in candidates:
                     candidates.remove(cid)
                     self._reject(self.clusters[cid])
-                continue
-            worst = self._worst(result, candidates)
-            if worst in candidates:
-                candidates.remove(worst)
-                self._reject(self.clusters[worst])
-            else:
-                self._revoke(self.clusters[worst], estimate)
+                else:
+                    self._revoke(self.clusters[cid], estimate)
         return []
+
+    def _dropped(self, result: JointResult, candidates: List[int]) -> List[int]:
+        """What a failed joint test drops before the next solve: the worst cluster (RRR, a
+        candidate or an accepted one), or with ``rrr.joint_drop`` = ``incompatible`` every
+        incompatible candidate at once."""
+        incompatible = self._incompatible(result, candidates)
+        if incompatible and self.config["rrr.joint_drop"] == "incompatible":
+            return incompatible
+        return [self._worst(result, candidates, incompatible)]
 
     def _incompatible(self, result: JointResult, candidates: List[int]) -> List[int]:
         """Candidates without a link within the per-link bound in the joint solve (RRR's candidate
@@ -753,7 +752,7 @@ class RRRMode(RobustMode):
             return []
         return [c for c in candidates if result.best_link[c] >= self.link_bound]
 
-    def _worst(self, result: JointResult, candidates: List[int]) -> int:
+    def _worst(self, result: JointResult, candidates: List[int], incompatible: List[int]) -> int:
         """The cluster with the worst consistency index (its chi2 over its own bound).
 
         As in RRR the worst candidate goes, except that an accepted cluster is revoked when it is
@@ -761,8 +760,7 @@ class RRRMode(RobustMode):
         more links than it does: more evidence against it than for it."""
         index = {cid: result.errors[cid] / self._set_bound(result.links[cid]) for cid in result.errors}
         # RRR's candidates are the clusters with a link within the per-link bound: one without any
-        # is the first to go
-        incompatible = self._incompatible(result, candidates)
+        # (``incompatible``, from _incompatible) is the first to go
         if incompatible:
             return max(incompatible, key=index.__getitem__)
         worst = max(index, key=index.__getitem__)
