@@ -11,7 +11,7 @@ import pytest
 from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import Edge
+from robust_backend.edges import Edge, EdgeKind
 from robust_backend.evaluation.metrics import rmse_xy
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
@@ -535,3 +535,32 @@ def test_joint_every_runs_fewer_larger_joint_tests():
     for index, decision in backend.decisions.items():
         assert decision.accepted == (index not in false), index
     assert sorted(lc_factor_keys(backend)) == sorted(A + B)
+
+
+def _reference_module():
+    """benchmarks/rrr_reference.py (a script, not a package module)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rrr_reference.py"
+    spec = importlib.util.spec_from_file_location("rrr_reference", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("offset, rejected", [(gtsam.Pose2(1.2, 0.6, 0.06), True), (gtsam.Pose2(0.05, 0.02, 0.002), False)])
+def test_the_batch_reference_decides_as_the_mode_on_the_small_world(offset, rejected):
+    # the README compares the mode with the released batch algorithm (benchmarks/rrr_reference.py)
+    # on the real sets; on the world of the two tests above both must decide the same
+    ds = world(110, A + B, F, offset)
+    reference = _reference_module().ReferenceRRR(ds, window=3)
+    accepted = reference.run()
+    assert len(reference.clusters) == 3
+    assert accepted == set(A + B) if rejected else accepted == set(A + B + F)
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3})
+    lcs = [e for e in robot_stream(ds).edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    mode_accepted = {(lcs[i].source, lcs[i].target) for i, d in backend.decisions.items() if d.accepted}
+    assert mode_accepted == accepted
