@@ -24,6 +24,13 @@ decisions are RRR's own, and where the incremental form differs. Prints JSON:
      "summary": {"bicocca_mean_ate_mean_m": .., "bicocca_median_ate_mean_m": .., ...}}
 
     python benchmarks/rrr_reference.py [--sets bovisa bicocca] [--bicocca 0.000 0.500 ...]
+    python benchmarks/rrr_reference.py --datasets manhattan --outliers 100 --policy random --seeds 1 2 3
+
+The cluster window is the mode's (sweep.PAPER_PARAMS: odometry rate 0 on Manhattan, Ring, RingCity,
+so every loop closure its own cluster; 10 s * 5 / 1 = 50 keyframes elsewhere); injected outliers
+are the paper's (``--perfect`` identities, groups of 10 for the group policies). Synthetic sets are
+scored as `evaluate` scores them (RMSE in their own frame, with precision / recall); like RRR's
+code, the pairs are a set, so a pair measured twice (Manhattan: 145) is one loop closure.
 """
 from __future__ import annotations
 
@@ -41,10 +48,11 @@ from robust_backend.datasets.base import Dataset
 from robust_backend.datasets.catalogue import BICOCCA_VARIANTS
 from robust_backend.datasets.readers import chain_odometry
 from robust_backend.edges import Edge, tangent_dim
-from robust_backend.evaluation.metrics import ate_statistics
-from robust_backend.evaluation.sources import load_dataset
+from robust_backend.evaluation.metrics import ate_statistics, precision_recall, rmse_xy
+from robust_backend.evaluation.sources import load_dataset, with_outliers
+from robust_backend.evaluation.sweep import PAPER_PARAMS
+from robust_backend.robust import rrr
 from robust_backend.robust.base import between_factor, gaussian_noise, pose_key
-from robust_backend.robust.rrr import chi2_quantile
 
 Pair = Tuple[int, int]
 
@@ -112,7 +120,7 @@ class ReferenceRRR:
         return between_factor(e, gaussian_noise(e.information), pose_key(e.source), pose_key(e.target))
 
     def bound(self, edges: int) -> float:
-        return chi2_quantile(0.95, self.dof * edges)
+        return rrr.chi2_quantile(0.95, self.dof * edges)
 
     def solve(self, active: Set[Pair]) -> Tuple[Dict[Pair, float], float, gtsam.Values]:
         """Odometry + ``active`` from the odometry guess: each link's chi2, the whole graph's, the result."""
@@ -185,32 +193,58 @@ class ReferenceRRR:
         return gtsam.LevenbergMarquardtOptimizer(graph, self.initial).optimize()
 
 
-def trial(name: str) -> Dict:
-    dataset = load_dataset(name)
+def window_of(name: str) -> int:
+    """The cluster window the `rrr` mode uses on ``name`` with the paper's parameters."""
+    config = {**rrr.DEFAULTS, **PAPER_PARAMS.get((name, "rrr"), {})}
+    return rrr.cluster_window(config["rrr.odometry_rate"], config["rrr.place_recognition_rate"])
+
+
+def trial(name: str, outliers: int = 0, policy: str = "random", seed: int = 1) -> Dict:
+    dataset = with_outliers(load_dataset(name), outliers, policy, 10 if "group" in policy else 0, True, seed)
     start = time.perf_counter()
-    rrr = ReferenceRRR(dataset)
-    accepted = rrr.run()
-    result = rrr.final_estimate(accepted)
+    reference = ReferenceRRR(dataset, window=window_of(name))
+    accepted = reference.run()
+    result = reference.final_estimate(accepted)
     elapsed = time.perf_counter() - start
     read = result.atPose2 if dataset.dim == 2 else result.atPose3
-    ate = ate_statistics({k: read(pose_key(k)) for k in dataset.initial or {}}, dataset.ground_truth or {})
-    return {"accepted": len(accepted), "loop_closures": len(rrr.loop_closures), "clusters": len(rrr.clusters),
-            "solves": rrr.solves, "rmse_m": ate["rmse_m"], "ate_mean_m": ate["mean_m"], "time_s": elapsed}
+    estimate = {k: read(pose_key(k)) for k in dataset.ground_truth or {} if result.exists(pose_key(k))}
+    out = {"accepted": len(accepted), "loop_closures": len(reference.loop_closures),
+           "clusters": len(reference.clusters), "solves": reference.solves, "time_s": elapsed}
+    if dataset.ground_truth_in_graph_frame:
+        false = {(dataset.edges[i].source, dataset.edges[i].target) for i in dataset.false_loop_closures}
+        scores = precision_recall(set(reference.loop_closures) - accepted, false)
+        out.update(rmse_m=rmse_xy(estimate, dataset.ground_truth), precision=scores.precision,
+                   recall=scores.recall, false_accepted=len(accepted & false))
+    else:
+        ate = ate_statistics(estimate, dataset.ground_truth)
+        out.update(rmse_m=ate["rmse_m"], ate_mean_m=ate["mean_m"])
+    return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sets", nargs="+", default=["bovisa", "bicocca"], choices=["bovisa", "bicocca"])
     p.add_argument("--bicocca", nargs="+", default=list(BICOCCA_VARIANTS), help="Bicocca variants")
+    p.add_argument("--datasets", nargs="+", help="any catalogue names instead of --sets (e.g. manhattan)")
+    p.add_argument("--outliers", type=int, default=0, help="with --datasets: injected outliers")
+    p.add_argument("--policy", default="random", help="with --datasets: random | local | group | localgroup")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1], help="with --datasets --outliers")
     args = p.parse_args(argv)
-    names = (["bovisa04", "bovisa06"] if "bovisa" in args.sets else []) + \
-            ([f"bicocca/{v}" for v in args.bicocca] if "bicocca" in args.sets else [])
+    if args.datasets:
+        seeds = args.seeds if args.outliers else [0]
+        runs = [(name, seed) for name in args.datasets for seed in seeds]
+    else:
+        runs = [(name, 0) for name in (["bovisa04", "bovisa06"] if "bovisa" in args.sets else []) +
+                ([f"bicocca/{v}" for v in args.bicocca] if "bicocca" in args.sets else [])]
     trials = {}
-    for n, name in enumerate(names, 1):
-        trials[name] = trial(name)
-        print(f"[{n}/{len(names)}] {name}: {trials[name]['accepted']} accepted, "
-              f"ATE mean {trials[name]['ate_mean_m']:.3f} m", file=sys.stderr, flush=True)
+    for n, (name, seed) in enumerate(runs, 1):
+        label = f"{name}/{args.policy}/{args.outliers}/{seed}" if args.outliers else name
+        trials[label] = trial(name, args.outliers, args.policy, seed)
+        error = trials[label].get("ate_mean_m", trials[label]["rmse_m"])
+        print(f"[{n}/{len(runs)}] {label}: {trials[label]['accepted']} accepted, {error:.3f} m", file=sys.stderr, flush=True)
     summary = {f"{k}_ate_mean_m": trials[k]["ate_mean_m"] for k in ("bovisa04", "bovisa06") if k in trials}
+    if args.datasets:
+        summary.update(mean_rmse_m=statistics.mean(t["rmse_m"] for t in trials.values()))
     bicocca = [t["ate_mean_m"] for k, t in trials.items() if k.startswith("bicocca/")]
     if bicocca:
         summary.update(bicocca_mean_ate_mean_m=statistics.mean(bicocca), bicocca_median_ate_mean_m=statistics.median(bicocca),
