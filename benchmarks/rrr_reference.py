@@ -59,6 +59,8 @@ Pair = Tuple[int, int]
 
 @dataclass
 class Cluster:
+    """RRR's cluster: the range of its links' newer and older ends, and the links still in it."""
+
     newer_low: int
     newer_high: int
     older_low: int
@@ -77,6 +79,7 @@ class Cluster:
 
 
 def clusterize(pairs: Sequence[Pair], window: int) -> List[Cluster]:
+    """Each pair, in sorted order, into the first cluster that takes it (window 0: all singletons)."""
     clusters: List[Cluster] = []
     for pair in sorted(pairs):
         newer, older = max(pair), min(pair)
