@@ -52,7 +52,7 @@ from robust_backend.evaluation.metrics import ate_statistics, precision_recall, 
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.evaluation.sweep import PAPER_PARAMS
 from robust_backend.robust import rrr
-from robust_backend.robust.base import between_factor, gaussian_noise, pose_key
+from robust_backend.robust.base import between_factor, gaussian_noise, pose_key, prior_factor
 
 Pair = Tuple[int, int]
 
@@ -105,17 +105,14 @@ class ReferenceRRR:
             self.initial.insert(pose_key(keyframe), pose)
         first = min(start)
         self.base = gtsam.NonlinearFactorGraph()
-        prior = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-9)
-        if dataset.dim == 2:
-            self.base.add(gtsam.PriorFactorPose2(pose_key(first), start[first], prior))
-        else:
-            self.base.add(gtsam.PriorFactorPose3(pose_key(first), start[first], prior))
+        self.base.add(prior_factor(pose_key(first), start[first], gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-9)))
         for e in odometry:
             self.base.add(self._factor(e))
         self.odometry_edges = len(odometry)
         self.factors = {pair: self._factor(e) for pair, e in self.loop_closures.items()}
         self.clusters = clusterize(list(self.loop_closures), window)
         self.cluster_of = {pair: i for i, c in enumerate(self.clusters) for pair in c.links}
+        self.link_bound = self.bound(1)
         self.solves = 0
 
     @staticmethod
@@ -125,18 +122,24 @@ class ReferenceRRR:
     def bound(self, edges: int) -> float:
         return rrr.chi2_quantile(0.95, self.dof * edges)
 
-    def solve(self, active: Set[Pair]) -> Tuple[Dict[Pair, float], float, gtsam.Values]:
-        """Odometry + ``active`` from the odometry guess: each link's chi2, the whole graph's, the result."""
-        self.solves += 1
+    def _graph(self, active: Set[Pair]) -> gtsam.NonlinearFactorGraph:
+        """All odometry (and the anchor) + the ``active`` loop closures."""
         graph = gtsam.NonlinearFactorGraph(self.base)
         for pair in sorted(active):
             graph.add(self.factors[pair])
+        return graph
+
+    def solve(self, active: Set[Pair]) -> Tuple[Dict[Pair, float], float]:
+        """Odometry + ``active`` from the odometry guess, ``iterations`` Gauss-Newton steps: each
+        link's chi2 and the whole graph's."""
+        self.solves += 1
+        graph = self._graph(active)
         params = gtsam.GaussNewtonParams()
         params.setMaxIterations(self.iterations)
         params.setRelativeErrorTol(0.0)
         params.setAbsoluteErrorTol(0.0)
         result = gtsam.GaussNewtonOptimizer(graph, self.initial, params).optimize()
-        return {pair: 2.0 * self.factors[pair].error(result) for pair in active}, 2.0 * graph.error(result), result
+        return {pair: 2.0 * self.factors[pair].error(result) for pair in active}, 2.0 * graph.error(result)
 
     def links(self, ids: Set[int]) -> Set[Pair]:
         return set().union(*(self.clusters[i].links for i in ids))
@@ -144,10 +147,10 @@ class ReferenceRRR:
     def intra_consistent(self) -> Set[int]:
         kept = set()
         for i, cluster in enumerate(self.clusters):
-            chi2, total, _ = self.solve(cluster.links)
+            chi2, total = self.solve(cluster.links)
             if total >= self.bound(self.odometry_edges + len(cluster.links)):
                 continue
-            cluster.links -= {pair for pair, value in chi2.items() if value > self.bound(1)}
+            cluster.links -= {pair for pair, value in chi2.items() if value > self.link_bound}
             if cluster.links:
                 kept.add(i)
         return kept
@@ -156,7 +159,7 @@ class ReferenceRRR:
         """Joint-test ``hypotheses`` with ``good``; drop the worst until it passes (RRR's recursion)."""
         while hypotheses:
             active = self.links(good | hypotheses)
-            chi2, total, _ = self.solve(active)
+            chi2, total = self.solve(active)
             if total < self.bound(self.odometry_edges + len(active)) and sum(chi2.values()) < self.bound(len(active)):
                 good |= hypotheses
                 return
@@ -178,8 +181,8 @@ class ReferenceRRR:
         rejected: Set[int] = set()
         while True:
             open_ = {i for i in consistent if i not in good and i not in rejected}
-            chi2, _, _ = self.solve(self.links(open_))
-            hypotheses = {self.cluster_of[pair] for pair, value in chi2.items() if value < self.bound(1)}
+            chi2, _ = self.solve(self.links(open_))
+            hypotheses = {self.cluster_of[pair] for pair, value in chi2.items() if value < self.link_bound}
             if not hypotheses:
                 return self.links(good)
             size, newly_rejected = len(good), set()
@@ -190,10 +193,7 @@ class ReferenceRRR:
 
     def final_estimate(self, accepted: Set[Pair]) -> gtsam.Values:
         """Odometry + the accepted loop closures solved to convergence from the odometry guess."""
-        graph = gtsam.NonlinearFactorGraph(self.base)
-        for pair in sorted(accepted):
-            graph.add(self.factors[pair])
-        return gtsam.LevenbergMarquardtOptimizer(graph, self.initial).optimize()
+        return gtsam.LevenbergMarquardtOptimizer(self._graph(accepted), self.initial).optimize()
 
 
 def window_of(name: str) -> int:

@@ -21,7 +21,7 @@ import numpy as np
 
 from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
 from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
-                          gaussian_noise, pose_key)
+                          gaussian_noise, pose_key, prior_factor)
 
 log = logging.getLogger(__name__)
 
@@ -684,8 +684,7 @@ class Backend:
             if keyframe == edge.source:  # only the very first keyframe: anchor it
                 pose = self._identity()
                 noise = gtsam.noiseModel.Isotropic.Sigma(tangent_dim(self.dim), self.settings.prior_sigma)
-                graph.add(gtsam.PriorFactorPose2(pose_key(keyframe), pose, noise) if self.dim == 2
-                          else gtsam.PriorFactorPose3(pose_key(keyframe), pose, noise))
+                graph.add(prior_factor(pose_key(keyframe), pose, noise))
             else:
                 source_pose = new_poses.get(edge.source) or self._read_pose(edge.source)
                 pose = source_pose.compose(edge.measurement)

@@ -559,7 +559,7 @@ def test_the_batch_reference_decides_as_the_mode_on_the_small_world(offset, reje
     reference = _reference_module().ReferenceRRR(ds, window=3)
     accepted = reference.run()
     assert len(reference.clusters) == 3
-    assert accepted == set(A + B) if rejected else accepted == set(A + B + F)
+    assert accepted == (set(A + B) if rejected else set(A + B + F))
     backend, false, _ = run(ds, {"rrr.cluster_window": 3})
     lcs = [e for e in robot_stream(ds).edges if e.kind is EdgeKind.LOOP_CLOSURE]
     mode_accepted = {(lcs[i].source, lcs[i].target) for i, d in backend.decisions.items() if d.accepted}

@@ -15,7 +15,7 @@ from typing import Any, Collection, Dict, List, Mapping, Sequence
 import gtsam
 import numpy as np
 
-from ..edges import Edge
+from ..edges import Edge, Pose
 
 
 def pose_key(keyframe: int) -> int:
@@ -139,6 +139,13 @@ def between_factor(edge: Edge, noise: gtsam.noiseModel.Base, source_key: int, ta
     if edge.dim == 2:
         return gtsam.BetweenFactorPose2(source_key, target_key, edge.measurement, noise)
     return gtsam.BetweenFactorPose3(source_key, target_key, edge.measurement, noise)
+
+
+def prior_factor(key: int, pose: Pose, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
+    """The native GTSAM prior of a pose (the graph's anchor, the gauge of a test's solve)."""
+    if isinstance(pose, gtsam.Pose2):
+        return gtsam.PriorFactorPose2(key, pose, noise)
+    return gtsam.PriorFactorPose3(key, pose, noise)
 
 
 def gaussian_noise(information: np.ndarray) -> gtsam.noiseModel.Base:

@@ -66,7 +66,7 @@ import numpy as np
 from ..edges import Edge, Pose, tangent_dim
 from . import params as P
 from .base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
-                   gaussian_noise, pose_key)
+                   gaussian_noise, pose_key, prior_factor)
 
 log = logging.getLogger(__name__)
 
@@ -902,7 +902,7 @@ class RRRMode(RobustMode):
         """A tight prior holding a test's first pose (the gauge; chi2 does not depend on it)."""
         key = self._keys[ordinal]
         noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
-        return gtsam.PriorFactorPose2(key, pose, noise) if self.dim == 2 else gtsam.PriorFactorPose3(key, pose, noise)
+        return prior_factor(key, pose, noise)
 
     def _subset(self, source: gtsam.Values, ranges: Sequence[Tuple[int, int]]) -> gtsam.Values:
         """The poses of ordinals lo..hi (each range) that ``source`` holds: a copy with the other keys
