@@ -71,6 +71,13 @@ def pose_xy(pose: Pose) -> np.ndarray:
     return np.asarray(pose.translation())[:2].copy()
 
 
+def pose_position(pose: Pose) -> np.ndarray:
+    """Position: (x, y) of a Pose2, (x, y, z) of a Pose3."""
+    if isinstance(pose, gtsam.Pose2):
+        return np.array([pose.x(), pose.y()])
+    return np.asarray(pose.translation(), dtype=float).copy()
+
+
 def pose_vector(pose: Pose) -> np.ndarray:
     """A flat vector for hashing/printing: Pose2 (x, y, theta); Pose3 (x, y, z, qw, qx, qy, qz)."""
     if isinstance(pose, gtsam.Pose2):

@@ -6,7 +6,7 @@ import math
 import gtsam
 import pytest
 
-from robust_backend.evaluation.metrics import ate_statistics, rmse_xy
+from robust_backend.evaluation.metrics import ate_statistics, position_rmse
 
 
 def test_ate_statistics_after_alignment_rmse_mean_and_median():
@@ -25,10 +25,19 @@ def test_ate_statistics_after_alignment_rmse_mean_and_median():
     assert stats["rmse_m"] == pytest.approx(math.sqrt(5.0), abs=1e-6)
     assert stats["mean_m"] == pytest.approx(2.0, abs=1e-6)
     assert stats["median_m"] == pytest.approx(2.0, abs=1e-6)
-    assert rmse_xy(estimate, truth, align=True) == pytest.approx(math.sqrt(5.0), abs=1e-6)
-    assert rmse_xy(estimate, truth, align=False) > 5.0  # unaligned, the frame counts
+    assert position_rmse(estimate, truth, align=True) == pytest.approx(math.sqrt(5.0), abs=1e-6)
+    assert position_rmse(estimate, truth, align=False) > 5.0  # unaligned, the frame counts
 
 
 def test_ate_statistics_without_shared_keyframes_are_nan():
     stats = ate_statistics({0: gtsam.Pose2()}, {1: gtsam.Pose2()})
     assert all(math.isnan(v) for v in stats.values())
+
+
+def test_a_3d_position_error_counts_z():
+    """Sphere2500's errors are mostly out of the xy plane: a 3D set is scored on x, y and z."""
+    truth = {k: gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(k, 0, 0)) for k in range(4)}
+    lifted = {k: gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(k, 0, 2.0 if k % 2 else 0.0)) for k in range(4)}
+    assert position_rmse(lifted, truth) == pytest.approx(math.sqrt(2.0))
+    aligned = ate_statistics(lifted, truth)["rmse_m"]  # no rigid motion removes an up-down zigzag
+    assert 0.8 < aligned < math.sqrt(2.0)  # an xy-only error would be 0

@@ -23,7 +23,7 @@ from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.datasets import synthetic  # noqa: E402
 from robust_backend.datasets.stream import robot_stream  # noqa: E402
 from robust_backend.edges import EdgeKind  # noqa: E402
-from robust_backend.evaluation.metrics import rmse_xy  # noqa: E402
+from robust_backend.evaluation.metrics import position_rmse  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.evaluation.sources import as_received  # noqa: E402
 from robust_backend.graph import BackendSettings  # noqa: E402
@@ -91,8 +91,8 @@ def test_live_matches_offline(bags, world_name, mode, tmp_path):
     live_poses = H.final_poses(rec, order)
     assert len(live_poses) == len(offline.poses) == len(order)
     align = not source.ground_truth_in_graph_frame
-    live_rmse = rmse_xy(live_poses, source.ground_truth, align=align)
-    offline_rmse = rmse_xy(offline.poses, source.ground_truth, align=align)
+    live_rmse = position_rmse(live_poses, source.ground_truth, align=align)
+    offline_rmse = position_rmse(offline.poses, source.ground_truth, align=align)
     tolerance = 0.01 if mode == "gauss" else 0.05
     assert live_rmse == pytest.approx(offline_rmse, rel=tolerance, abs=1e-6)
 

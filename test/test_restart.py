@@ -25,7 +25,7 @@ from robust_backend import persist
 from robust_backend.datasets import synthetic
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import EdgeKind
-from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.evaluation.run import run_stream
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.live import LiveGraph, LiveSettings
@@ -212,8 +212,8 @@ def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path, backend_no
     # the path of an uninterrupted run (the offline run of the same stream groups as the live node)
     reference = run_stream(stream, mode, BackendSettings())
     poses = H.final_poses(rec, order)
-    restarted_rmse = rmse_xy(poses, dataset.ground_truth)
-    reference_rmse = rmse_xy(reference.poses, dataset.ground_truth)
+    restarted_rmse = position_rmse(poses, dataset.ground_truth)
+    reference_rmse = position_rmse(reference.poses, dataset.ground_truth)
     max_diff = max(float(np.hypot(*(np.asarray(poses[k].translation()) - np.asarray(p.translation()))))
                    for k, p in reference.poses.items())
     print(f"\nrestart: {len(killed['edges'])} of {len(messages)} edges persisted at the kill, resent "

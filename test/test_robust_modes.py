@@ -12,7 +12,7 @@ from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import Edge, EdgeKind
-from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import MODES, State, make_mode
 from robust_backend.robust import dcs as dcs_module
@@ -74,7 +74,7 @@ def run(mode: str, dim: int = 2, params=None, update_every: int = 4, with_false:
     backend = Backend(make_mode(mode, dim, params), BackendSettings(dim=dim, update_every=update_every))
     backend.run(stream.edges)
     false = stream.false_loop_closure_ordinals
-    return backend, false, rmse_xy(backend.poses(), ds.ground_truth)
+    return backend, false, position_rmse(backend.poses(), ds.ground_truth)
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +218,7 @@ def test_final_relinearization_keeps_the_graph_usable():
     whole = Backend(make_mode("mm", 2), BackendSettings(dim=2, update_every=4))
     whole.run(edges)
     assert {i: d.state for i, d in split.decisions.items()} == {i: d.state for i, d in whole.decisions.items()}
-    assert rmse_xy(split.poses(), ds.ground_truth) < 0.3
+    assert position_rmse(split.poses(), ds.ground_truth) < 0.3
     live = {s for slots in split._lc_factor_indices.values() for s in slots}
     factors = split.isam.getFactorsUnsafe()
     assert live and all(factors.exists(s) for s in live)
@@ -372,7 +372,7 @@ def test_final_restart_keeps_the_lower_objective_and_reaches_the_batch_optimum()
     for restart in (False, True):
         backend = Backend(make_mode("sc", 2), BackendSettings(dim=2, final_restart=restart))
         backend.run(stream.edges)
-        out[restart] = (backend.objective(), rmse_xy(backend.poses(), ds.ground_truth))
+        out[restart] = (backend.objective(), position_rmse(backend.poses(), ds.ground_truth))
         if restart:
             kept, from_odometry = backend.restart_objective
             assert kept == pytest.approx(out[False][0], rel=1e-9)  # the same incremental solution first

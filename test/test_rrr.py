@@ -12,7 +12,7 @@ from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import Edge, EdgeKind
-from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
 from robust_backend.robust import rrr
@@ -169,7 +169,7 @@ def test_false_cluster_that_passes_intra_is_rejected_by_the_inter_cluster_test()
         assert decision.accepted == (index not in false), index
         assert mode.state_of(index) is decision.state
     assert sorted(lc_factor_keys(backend)) == sorted(A + B)
-    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+    assert position_rmse(backend.poses(), ds.ground_truth) < 0.1
 
 
 def test_the_same_cluster_is_accepted_when_nothing_contradicts_it():
@@ -197,7 +197,7 @@ def test_revoked_cluster_is_removed_from_the_isam2_graph():
     assert (44, 2) not in lc_factor_keys(backend)
     assert sorted(lc_factor_keys(backend)) == sorted(true)
     assert all(backend.decisions[i].accepted for i in backend.loop_closures if i != bad)
-    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+    assert position_rmse(backend.poses(), ds.ground_truth) < 0.1
 
 
 @pytest.mark.parametrize("restart", [True, False, "false"])
@@ -215,7 +215,7 @@ def test_flush_solves_rrr_graph_again_from_odometry_unless_told_not_to(restart):
         assert backend.objective() == pytest.approx(min(kept, from_odometry), rel=1e-9)
     else:
         assert backend.restart_objective is None
-    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+    assert position_rmse(backend.poses(), ds.ground_truth) < 0.1
 
 
 def test_the_false_link_was_in_the_graph_before_it_was_revoked():
@@ -299,7 +299,7 @@ def test_rrr_in_se3():
         assert decision.accepted == (index not in false), index
     [fc] = {backend.mode.cluster_of(i) for i in false}
     assert backend.mode.clusters[fc].state is rrr.ClusterState.REJECTED
-    assert rmse_xy(backend.poses(), ds.ground_truth) < 0.1
+    assert position_rmse(backend.poses(), ds.ground_truth) < 0.1
 
 
 def test_components_split_at_bridges_and_never_share_a_pose():

@@ -8,11 +8,12 @@ from typing import Dict, Iterable, Mapping, Optional, Sequence, Set
 import gtsam
 import numpy as np
 
-from ..edges import Pose, pose_xy
+from ..edges import Pose, pose_position
 
 
-def rmse_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], align: bool = False) -> float:
-    """Root mean square xy position error over the keyframes both have.
+def position_rmse(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], align: bool = False) -> float:
+    """Root mean square position error over the keyframes both have (x, y for Pose2; x, y, z
+    for Pose3: a 3D set's errors are mostly out of any one plane, e.g. Sphere2500's).
 
     ``align=False``: in the graph's own frame (synthetic sets, as the paper scores them).
     ``align=True``: ATE after the optimal rigid alignment of the estimate onto the ground truth
@@ -20,37 +21,38 @@ def rmse_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], alig
     """
     if align:
         return ate_statistics(estimate, ground_truth)["rmse_m"]
-    ids, est, gt = _shared_xy(estimate, ground_truth)
+    ids, est, gt = _shared_positions(estimate, ground_truth)
     if not ids:
         return math.nan
     return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
 
 
-def _shared_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
-    """(ids, estimate xy, ground truth xy) over the keyframes both have, in id order."""
+def _shared_positions(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
+    """(ids, estimate positions, ground-truth positions) over the keyframes both have, in id order."""
     ids = sorted(set(estimate) & set(ground_truth))
-    est = np.array([pose_xy(estimate[i]) for i in ids]).reshape(-1, 2)
-    gt = np.array([pose_xy(ground_truth[i]) for i in ids]).reshape(-1, 2)
+    width = len(pose_position(estimate[ids[0]])) if ids else 2
+    est = np.array([pose_position(estimate[i]) for i in ids]).reshape(-1, width)
+    gt = np.array([pose_position(ground_truth[i]) for i in ids]).reshape(-1, width)
     return ids, est, gt
 
 
-def aligned_xy(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
-    """(ids, estimate xy aligned onto the ground truth, ground truth xy) over the shared
-    keyframes: the trajectory :func:`rmse_xy` scores with ``align=True``, for plots."""
-    ids, est, gt = _shared_xy(estimate, ground_truth)
+def aligned_positions(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]):
+    """(ids, estimate positions aligned onto the ground truth, ground-truth positions) over the
+    shared keyframes: what :func:`position_rmse` scores with ``align=True``; plots take [:, :2]."""
+    ids, est, gt = _shared_positions(estimate, ground_truth)
     if len(ids) >= 2:
         est = _align(est, gt, estimate, ground_truth, ids)
     return ids, est, gt
 
 
 def ate_statistics(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose]) -> Dict[str, float]:
-    """RMSE, mean and median of the xy position errors after the optimal rigid alignment.
+    """RMSE, mean and median of the position errors after the optimal rigid alignment.
 
     Why the mean too: on the real sets the paper's Table III comes from the Rawseeds toolkit's
     get_ATE (its Fig. 2), and RRR's 41 Bicocca results here reproduce the paper's mean / median /
     max (1.64 / 1.10 / 2.96 m) as the mean error (1.643 / 1.108 / 2.964), not as RMSE (1.793 /
     1.182 / 3.359): ``ate_mean_m`` of `evaluate --json`, benchmarks/rrr_datasets.py."""
-    ids, est, gt = aligned_xy(estimate, ground_truth)
+    ids, est, gt = aligned_positions(estimate, ground_truth)
     if not ids:
         return {"rmse_m": math.nan, "mean_m": math.nan, "median_m": math.nan}
     err = np.linalg.norm(est - gt, axis=1)
@@ -65,7 +67,7 @@ def _align(est: np.ndarray, gt: np.ndarray, estimate, ground_truth, ids) -> np.n
         gt_T_est = gtsam.Pose3.Align(a, b)
         if gt_T_est is None:
             return est
-        return np.array([np.asarray(gt_T_est.transformFrom(b[:, k]))[:2] for k in range(b.shape[1])])
+        return np.array([np.asarray(gt_T_est.transformFrom(b[:, k])) for k in range(b.shape[1])])
     gt_T_est = gtsam.Pose2.Align(gt.T.copy(), est.T.copy())
     if gt_T_est is None:
         return est

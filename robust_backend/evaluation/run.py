@@ -9,7 +9,7 @@ from ..edges import EdgeKind, Pose
 from ..graph import Backend, BackendSettings
 from ..robust import State, make_mode
 from ..datasets.stream import Stream
-from .metrics import ate_statistics, max_f_scores, precision_recall, rmse_xy
+from .metrics import ate_statistics, max_f_scores, precision_recall, position_rmse
 
 # Modes whose weights are continuous: precision/recall at the max-F threshold, as the paper.
 CONTINUOUS_WEIGHT_MODES = {"sc"}
@@ -105,7 +105,7 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         ate = ate_statistics(poses, ground_truth)
         rmse, ate_mean = ate["rmse_m"], ate["mean_m"]
     else:
-        rmse = rmse_xy(poses, ground_truth) if ground_truth else float("nan")
+        rmse = position_rmse(poses, ground_truth) if ground_truth else float("nan")
     label = dict(label or {})
     result = TrialResult(
         dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),

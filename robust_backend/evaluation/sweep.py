@@ -387,10 +387,11 @@ def trajectory_arrays(poses, ground_truth, align: bool) -> Dict[str, np.ndarray]
     """Estimate xy (aligned onto the ground truth for real sets, as the paper plots them) and
     the ground truth xy over the same keyframes, as float32."""
     from ..edges import pose_xy
-    from .metrics import aligned_xy
+    from .metrics import aligned_positions
 
     if ground_truth and align:
-        ids, est, gt = aligned_xy(poses, ground_truth)
+        ids, est, gt = aligned_positions(poses, ground_truth)
+        est, gt = est[:, :2], gt[:, :2]
     else:
         ids = sorted(poses)
         est = np.array([pose_xy(poses[i]) for i in ids]) if ids else np.zeros((0, 2))

@@ -19,7 +19,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from ..datasets import synthetic
 from ..edges import EdgeKind, Pose
-from ..evaluation.metrics import precision_recall, rmse_xy
+from ..evaluation.metrics import precision_recall, position_rmse
 from ..evaluation.plots import plot_paths
 from ..evaluation.sweep import PAPER_PARAMS
 from ..robust import MODES
@@ -68,7 +68,7 @@ def score(mode: str, poses: Dict[int, Pose], decisions: Dict[int, bool], n_lc: i
     rejected = {i for i, accepted in decisions.items() if not accepted}
     scores = precision_recall(rejected, false)
     return {"mode": mode, "poses": len(poses), "loop_closures": n_lc,
-            "rmse_m": rmse_xy(poses, ground_truth, align=align) if ground_truth else math.nan,
+            "rmse_m": position_rmse(poses, ground_truth, align=align) if ground_truth else math.nan,
             "precision": scores.precision, "recall": scores.recall, "accepted": len(decisions) - len(rejected),
             "rejected": len(rejected), "undecided": n_lc - len(decisions),
             "false_accepted": len(false - rejected), "true_rejected": len(rejected - false)}
