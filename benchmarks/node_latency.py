@@ -26,7 +26,7 @@ from pathlib import Path
 
 from robust_backend.datasets.bag_source import read_bag
 from robust_backend.edges import EdgeKind
-from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.graph import BackendSettings
 from robust_backend.tools import dataset_to_bag
 from robust_backend.tools import live_run as L
@@ -50,7 +50,7 @@ def measure(stream, source, bag: Path, mode: str, workdir: Path, timeout: float,
         out["keyframes_per_s_window"] = {"keyframes": first[0], "seconds": round(first[1], 3)}
     if run.finished and run.recording.paths:
         poses = L.final_poses(run.recording, run.order, source.dim)
-        out["rmse_m"] = round(rmse_xy(poses, source.ground_truth, align=not source.ground_truth_in_graph_frame), 4)
+        out["rmse_m"] = round(position_rmse(poses, source.ground_truth, align=not source.ground_truth_in_graph_frame), 4)
     else:
         out["log_tail"] = run.log[-2000:]
     return out

@@ -48,7 +48,7 @@ from robust_backend.datasets.base import Dataset
 from robust_backend.datasets.catalogue import BICOCCA_VARIANTS
 from robust_backend.datasets.readers import chain_odometry
 from robust_backend.edges import Edge, tangent_dim
-from robust_backend.evaluation.metrics import ate_statistics, precision_recall, rmse_xy
+from robust_backend.evaluation.metrics import ate_statistics, precision_recall, position_rmse
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.evaluation.sweep import PAPER_PARAMS
 from robust_backend.robust import rrr
@@ -216,7 +216,7 @@ def trial(name: str, outliers: int = 0, policy: str = "random", seed: int = 1) -
     if dataset.ground_truth_in_graph_frame:
         false = {(dataset.edges[i].source, dataset.edges[i].target) for i in dataset.false_loop_closures}
         scores = precision_recall(set(reference.loop_closures) - accepted, false)
-        out.update(rmse_m=rmse_xy(estimate, dataset.ground_truth), precision=scores.precision,
+        out.update(rmse_m=position_rmse(estimate, dataset.ground_truth), precision=scores.precision,
                    recall=scores.recall, false_accepted=len(accepted & false))
     else:
         ate = ate_statistics(estimate, dataset.ground_truth)

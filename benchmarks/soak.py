@@ -36,7 +36,7 @@ from robust_backend.evaluation.sources import load_dataset
 from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import EdgeKind
-from robust_backend.evaluation.metrics import rmse_xy
+from robust_backend.evaluation.metrics import position_rmse
 
 UPDATE_LINE = re.compile(r"update: group (\d+), (\d+) keyframes, \+(\d+)/-(\d+) loop closures, ([0-9.]+) s")
 
@@ -187,7 +187,7 @@ def main(argv=None) -> int:
     if finished and rec.paths:
         poses = H.final_poses(rec, order)
         if dataset.ground_truth:
-            result["rmse_m"] = round(rmse_xy(poses, dataset.ground_truth, align=not dataset.ground_truth_in_graph_frame), 4)
+            result["rmse_m"] = round(position_rmse(poses, dataset.ground_truth, align=not dataset.ground_truth_in_graph_frame), 4)
     if finished and state.exists() and not args.no_restore_check:
         result["restored"] = restored_rss(state, params, len(order), args.timeout, workdir)
         if result["restored"].get("rss_kib") and rss_end:
