@@ -86,6 +86,8 @@
       joint_drop: "worst"
       # [ro] RRR: updates between joint tests (1 = every update; more: fewer, larger joint tests)
       joint_every: 1
+      # [ro] RRR: a failed intra test rejects its cluster (0, paper) or drops the worst link and tests the rest again, at most this many times
+      intra_drops: 0
       # [ro] RRR: clusters entering a test per update (bounds the work)
       max_clusters_per_update: 10
       # [ro] RRR: joint solves per update (bounds the work)

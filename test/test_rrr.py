@@ -113,7 +113,7 @@ def test_window_derived_from_the_two_rates_as_rrr_documents():
 @pytest.mark.parametrize("params", [
     {"rrr.place_recognition_rate": 0}, {"rrr.odometry_rate": -1}, {"rrr.chi2_quantile": 1.0},
     {"rrr.cluster_window": 2.5}, {"rrr.max_solves_per_update": 0}, {"rrr.windw": 3},
-    {"rrr.joint_test": "maybe"}, {"rrr.final_restart": "maybe"},
+    {"rrr.joint_test": "maybe"}, {"rrr.final_restart": "maybe"}, {"rrr.intra_drops": -1},
 ])
 def test_bad_parameters_are_refused(params):
     with pytest.raises(ValueError):
@@ -153,6 +153,22 @@ def test_grossly_false_cluster_fails_the_intra_test():
     for index, decision in backend.decisions.items():
         assert decision.accepted == (index not in false)
         assert backend.in_graph(index) == (index not in false)
+
+
+@pytest.mark.parametrize("drops", [0, 2])
+def test_intra_drops_keeps_the_true_links_of_a_cluster_a_gross_outlier_joined(drops):
+    # one grossly false link (45 -> 3, 10 m off) falls in the window of the true cluster A: RRR
+    # (rrr.intra_drops 0) fails A's intra test on the total chi2 and rejects all nine links; with
+    # drops the worst link is dropped and the other eight pass the test again
+    ds = world(90, A + B, [(45, 3)], gtsam.Pose2(-8.0, 3.0, 1.0))
+    backend, false, _ = run(ds, {"rrr.cluster_window": 3, "rrr.intra_drops": drops})
+    mode = backend.mode
+    [joined] = {mode.cluster_of(i) for i in false}
+    assert len(mode.clusters[joined].members) == len(A) + 1
+    for index, decision in backend.decisions.items():
+        in_a = mode.cluster_of(index) == joined
+        expected = index not in false and (drops > 0 or not in_a)
+        assert decision.accepted == expected, (drops, index)
 
 
 def test_false_cluster_that_passes_intra_is_rejected_by_the_inter_cluster_test():

@@ -28,6 +28,11 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   without a link within the per-link bound at once where RRR drops one cluster per failed solve;
   ``rrr.joint_every`` = N joint-tests every N-th update, so fewer and larger groups (up to N times
   ``rrr.max_clusters_per_update`` candidates; the solves per update stay bounded).
+* an option that is not RRR's, for clusters that true and false links share: ``rrr.intra_drops``
+  = N > 0 lets a failed intra test drop its worst link (largest chi2 in the failed solve) and test
+  the rest again, up to N times, where RRR rejects the whole cluster (so an intra test costs up to
+  N + 1 solves). With a window, many random outliers merge into the clusters of the true links:
+  Ring + 1000 random (window 10, drops 200), 4.5 m where RRR, SC and MM end at 15-143 m (README).
 
 Bounded work per update (the stream never waits for a backlog): at most
 ``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
@@ -104,6 +109,7 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.joint_test": "rrr",  # rrr | sum | candidates | each: see RRRMode._joint
     "rrr.joint_drop": "worst",  # worst (paper) | incompatible: see RRRMode._inter
     "rrr.joint_every": 1,  # updates between joint tests (1: every update, as RRR): see RRRMode._work
+    "rrr.intra_drops": 0,  # a failed intra test rejects the cluster (0, paper) or drops its worst link, this many times: see RRRMode._intra
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
@@ -122,6 +128,7 @@ DESCRIPTIONS: Dict[str, str] = {
     "rrr.joint_test": "RRR joint test: rrr (paper) | sum | candidates | each (robust/rrr.py)",
     "rrr.joint_drop": "RRR: a failed joint test drops the worst cluster (paper) | every incompatible candidate at once",
     "rrr.joint_every": "RRR: updates between joint tests (1 = every update; more: fewer, larger joint tests)",
+    "rrr.intra_drops": "RRR: a failed intra test rejects its cluster (0, paper) or drops the worst link and tests the rest again, at most this many times",
     "rrr.max_clusters_per_update": "RRR: clusters entering a test per update (bounds the work)",
     "rrr.max_solves_per_update": "RRR: joint solves per update (bounds the work)",
     "rrr.retest_ratio": "RRR: a rejected cluster is re-tested once its chi2 at the estimate fell below this share",
@@ -148,6 +155,7 @@ _VALIDATORS = {
     "rrr.joint_test": lambda k, v: P.choice(k, v, JOINT_TESTS),
     "rrr.joint_drop": lambda k, v: P.choice(k, v, JOINT_DROPS),
     "rrr.joint_every": lambda k, v: _integer(k, v, 1),
+    "rrr.intra_drops": lambda k, v: _integer(k, v, 0),
     "rrr.max_clusters_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.max_solves_per_update": lambda k, v: _integer(k, v, 1),
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
@@ -567,16 +575,23 @@ class RRRMode(RobustMode):
             self._intra(self.clusters[self._closed.pop(0)])
 
     def _intra(self, cluster: Cluster) -> None:
-        """Odometry + this cluster alone, from odometry: reject all, or drop the bad links."""
+        """Odometry + this cluster alone, from odometry: reject all, or drop the bad links
+        (``rrr.intra_drops``: first drop the worst link and test again, that many times)."""
         self.stats["intra_tests"] += 1
-        members = cluster.members
+        members = list(cluster.members)
         result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
         good = self.intra_verdict(members, result, error)
+        drops = self.config["rrr.intra_drops"]
+        while not good and result is not None and len(members) > 1 and drops > 0:
+            drops -= 1
+            members.remove(max(members, key=lambda i: self._lc_factor[i].error(result)))
+            result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
+            good = self.intra_verdict(members, result, error)
         if not good:
             self._kill(cluster)
             return
         cluster.good = good
-        for i in members:
+        for i in cluster.members:
             if i not in good:
                 self._set(i, State.REJECTED)
         cluster.span = self._span(cluster.good)
