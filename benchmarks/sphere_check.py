@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from typing import Dict, List
 
 import gtsam
@@ -34,16 +32,9 @@ from robust_backend.tools import evaluate
 DATASET = "sphere2500"
 
 
-def trial(argv: List[str], path: str) -> Dict:
-    """One `evaluate` run (its table to stderr, stdout kept for the JSON); its record."""
-    stdout = sys.stdout
-    sys.stdout = sys.stderr
-    try:
-        evaluate.main(["--dataset", DATASET, "--quiet", "--json", path] + argv)
-    finally:
-        sys.stdout = stdout
-    with open(path) as fh:
-        return json.load(fh)
+def trial(argv: List[str]) -> List[Dict]:
+    """The records of one `evaluate` run on the set (one per mode)."""
+    return evaluate.records(["--dataset", DATASET] + argv)
 
 
 def sc_model_batch(xi: float) -> Dict[str, float]:
@@ -81,19 +72,16 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--modes", nargs="+", default=["sc", "mm", "dcs"])
     args = p.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        clean = trial(["--mode", "gauss", "--mode", "sc"], os.path.join(tmp, "clean.json"))
-        reference = clean[0]["rmse_m"]
-        trials = []
-        for seed in args.seeds:
-            modes = [a for m in args.modes for a in ("--mode", m)]
-            records = trial(modes + ["--outliers", str(args.outliers), "--policy", "random", "--seed", str(seed)],
-                            os.path.join(tmp, f"seed{seed}.json"))
-            for r in records if isinstance(records, list) else [records]:
-                trials.append({"mode": r["mode"], "seed": seed, "outliers": args.outliers, "rmse_m": round(r["rmse_m"], 4),
-                               "ratio": round(r["rmse_m"] / reference, 3), "within_10_percent": r["rmse_m"] <= 1.1 * reference,
-                               "false_accepted": r["false_accepted"], "true_rejected": r["true_rejected"],
-                               "time_s": round(r["time_s"], 1), "max_update_s": round(r["max_update_s"], 2)})
+    clean = trial(["--mode", "gauss", "--mode", "sc"])
+    reference = clean[0]["rmse_m"]
+    trials = []
+    for seed in args.seeds:
+        modes = [a for m in args.modes for a in ("--mode", m)]
+        for r in trial(modes + ["--outliers", str(args.outliers), "--policy", "random", "--seed", str(seed)]):
+            trials.append({"mode": r["mode"], "seed": seed, "outliers": args.outliers, "rmse_m": round(r["rmse_m"], 4),
+                           "ratio": round(r["rmse_m"] / reference, 3), "within_10_percent": r["rmse_m"] <= 1.1 * reference,
+                           "false_accepted": r["false_accepted"], "true_rejected": r["true_rejected"],
+                           "time_s": round(r["time_s"], 1), "max_update_s": round(r["max_update_s"], 2)})
     sc_clean = clean[1]
     print(json.dumps({"dataset": DATASET, "gauss_outlier_free_rmse_m": round(reference, 4), "trials": trials,
                       "sc_outlier_free": {"rmse_m": round(sc_clean["rmse_m"], 4), "ratio": round(sc_clean["rmse_m"] / reference, 3),

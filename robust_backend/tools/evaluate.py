@@ -169,6 +169,12 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     return results
 
 
+def records(argv: List[str]) -> List[Dict[str, Any]]:
+    """The `evaluate --json` records of one evaluate command line (one per mode), nothing printed:
+    for benchmark scripts."""
+    return run(build_parser().parse_args(list(argv) + ["--quiet"]))
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     from . import sweep_cli
 
