@@ -307,3 +307,15 @@ def test_paper_numbers_match_the_papers_text():
                 if v is not None:
                     assert f"{v:g}" in body, (group, mode, v)
     assert paper_numbers.group_of("bicocca/0.250") == "Bicocca"
+
+
+def test_evaluate_records_gives_one_record_per_mode_and_prints_nothing(capsys):
+    """What benchmark scripts call: the records of one evaluate command line, stdout left alone."""
+    from robust_backend.tools import evaluate
+
+    records = evaluate.records(["--dataset", "synthetic_ring", "--mode", "gauss", "--mode", "dcs",
+                                "--outliers", "5", "--seed", "1"])
+    assert [r["mode"] for r in records] == ["gauss", "dcs"]
+    assert all(r["outliers"] == 5 and r["poses"] > 0 and math.isfinite(r["rmse_m"]) for r in records)
+    assert records[0]["accepted"] == records[0]["loop_closures"]  # gauss takes every loop closure
+    assert capsys.readouterr().out == ""
