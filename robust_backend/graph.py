@@ -14,7 +14,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import gtsam
 import numpy as np
@@ -285,6 +285,11 @@ class Backend:
         """Edges queued but not yet in iSAM2."""
         return len(self._queue)
 
+    def unconverged(self) -> bool:
+        """The graph changed since the last final relinearisations ran to the end (an interrupted
+        flush leaves this set: the next idle flush runs them again)."""
+        return bool(self.settings.final_relinearizations) and self.updates != self._relinearized_at
+
     def complete_groups(self) -> int:
         """Queued groups that are known to be complete (a later group has started)."""
         if not self._queue:
@@ -297,17 +302,21 @@ class Backend:
             return None
         return self._update(self._queue[0][0])
 
-    def flush(self) -> List[UpdateReport]:
+    def flush(self, interrupted: Optional[Callable[[], bool]] = None) -> List[UpdateReport]:
         """Fold everything queued (end of a stream, or the live node's idle timeout), let the mode
-        finish, then converge the estimate (``final_relinearizations`` full relinearisations)."""
+        finish, then converge the estimate (``final_relinearizations`` full relinearisations).
+
+        ``interrupted`` (live: new edges are waiting) is asked before every final relinearisation:
+        when it says so the passes stop at the estimate of the last one (a pass is one batch step,
+        City10000 0.5 s, where all of them take up to a minute), and the next flush runs them again."""
         reports = []
         while self._queue:
             reports.append(self._update(self._queue[0][0]))
         reports.extend(self._finish_mode())
-        reports.extend(self._final_relinearization())
+        reports.extend(self._final_relinearization(interrupted))
         return reports
 
-    def _final_relinearization(self) -> List[UpdateReport]:
+    def _final_relinearization(self, interrupted: Optional[Callable[[], bool]] = None) -> List[UpdateReport]:
         """Full relinearisations until converged (see BackendSettings), only when the graph changed
         since the last ones, and the restart from odometry when asked; a report (no new group)
         when decisions changed."""
@@ -315,11 +324,13 @@ class Backend:
             return []
         start = time.perf_counter()
         faults = len(self.faults)
-        done = self._converge()
-        if self.settings.final_restart or self.mode.final_restart:
-            done += self._restart_from_odometry()
+        done, cut = self._converge(interrupted)
+        if not cut and (self.settings.final_restart or self.mode.final_restart):
+            passes, cut = self._restart_from_odometry(interrupted)
+            done += passes
         self.final_passes = done
-        self._relinearized_at = self.updates
+        if not cut:  # converged: nothing to do until the graph changes
+            self._relinearized_at = self.updates
         if not done:
             return []
         changed = self._update_decisions([])
@@ -328,14 +339,16 @@ class Backend:
         return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
                              self._faults_since(faults))]
 
-    def _converge(self) -> int:
+    def _converge(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[int, bool]:
         """Full relinearisations until no keyframe moves more than final_tolerance or the objective
         changes by less than final_error_tolerance of itself (at most final_relinearizations);
-        the number of passes run."""
+        the number of passes run, and whether ``interrupted`` cut them short."""
         done = 0
         before = self._translations()
         objective = self.objective()
         for _ in range(self.settings.final_relinearizations):
+            if interrupted is not None and interrupted():
+                return done, True
             if not self._relinearize_all():
                 break
             done += 1
@@ -347,13 +360,13 @@ class Backend:
                 break
             if abs(previous - objective) <= self.settings.final_error_tolerance * max(abs(previous), 1.0):
                 break
-        return done
+        return done, False
 
-    def _restart_from_odometry(self) -> int:
+    def _restart_from_odometry(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[int, bool]:
         """Solve the same factors again from the odometry guess (as a batch solver starts: poses
         composed along odometry, a mode's own variables at their initial values), converge it like
         the incremental estimate, and keep whichever has the lower objective (``objective``).
-        The passes run (the rebuild counts as one)."""
+        The passes run (the rebuild counts as one), and whether ``interrupted`` cut them short."""
         kept = (self.isam, self._theta_ref, self._estimate, self._lc_factor_indices)
         kept_mode, kept_objective = self.mode.state(), self.objective()
         try:
@@ -365,11 +378,12 @@ class Backend:
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
         except Exception as err:
             self._fault(f"final restart from odometry failed, kept the incremental estimate: {_text(err)}")
-            return 0
+            return 0, False
         self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
         self._refresh_mode()
         self._poses = None
-        passes = 1 + self._converge()
+        converged, cut = self._converge(interrupted)
+        passes = 1 + converged
         self.restart_objective = (kept_objective, self.objective())
         keep_restart = self.restart_objective[1] < kept_objective
         log.info("final restart from odometry: objective %.3f incremental, %.3f from odometry: kept %s",
@@ -378,7 +392,7 @@ class Backend:
             self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = kept
             self.mode.set_state(kept_mode)
             self._poses = None
-        return passes
+        return passes, cut
 
     def objective(self) -> float:
         """What the graph minimises at the current estimate: the factors' error, plus the mode's

@@ -213,9 +213,13 @@ class LiveGraph:
             return "expire"
         if self.backend.complete_groups() and self._settled(now):
             return "step"
-        if self.backend.pending() and self._idle(now):
+        if self._flush_wanted() and self._idle(now):
             return "flush"
         return None
+
+    def _flush_wanted(self) -> bool:
+        """Edges queued, or final passes an arriving edge cut short (Backend.flush)."""
+        return bool(self.backend.pending()) or self.backend.unconverged()
 
     def next_deadline(self, now: float) -> Optional[float]:
         """When :meth:`due` may change with no new input (the worker sleeps until then)."""
@@ -225,12 +229,13 @@ class LiveGraph:
             times.append(self._hold_expires(self._held[0]))
         if self.backend.complete_groups():
             times.append(now + max(0.0, w - self._open_time(now)))
-        if self.backend.pending():
+        if self._flush_wanted():
             times.append(self._quiet_since(self._last_arrival) + self.settings.flush_timeout)
         return min(times) if times else None
 
-    def fold(self, now: float) -> FoldResult:
-        """Do at most one thing: expire held edges, fold one group, or flush everything queued."""
+    def fold(self, now: float, interrupted: Optional[Callable[[], bool]] = None) -> FoldResult:
+        """Do at most one thing: expire held edges, fold one group, or flush everything queued
+        (``interrupted``: new edges are waiting; it cuts the flush's final passes, Backend.flush)."""
         action = self.due(now)
         result = FoldResult(action)
         if action is None:
@@ -245,7 +250,7 @@ class LiveGraph:
                 report = self.backend.step()
                 result.reports = [report] if report is not None else []
             else:
-                result.reports = self.backend.flush()
+                result.reports = self.backend.flush(interrupted)
         except Exception as err:  # the node must keep running; counted as solver_error
             result.error = f"{type(err).__name__}: {err}"
             self._next_group += 1

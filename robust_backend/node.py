@@ -260,7 +260,7 @@ class BackendNode(Node):
         with self._lock:
             for arrival, edge in items:
                 refusals += self.live.offer(edge, arrival)
-            result = self.live.fold(time.monotonic())
+            result = self.live.fold(time.monotonic(), interrupted=lambda: len(self.inbox) > 0)
             refusals += result.refusals
             decisions = self._new_decisions(result)
             flushed = result.action == "flush"

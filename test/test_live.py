@@ -220,7 +220,7 @@ def test_solver_error_is_caught():
     for e in _odometry(3):
         live.offer(e, 0.0)
 
-    def boom():
+    def boom(interrupted=None):
         raise RuntimeError("indeterminant system")
 
     live.backend.flush = boom
@@ -252,3 +252,25 @@ def test_the_window_is_waited_once_not_once_per_group_behind_a_backlog():
     assert live.fold(5.0).action == "step"
     assert live.due(5.0) == "step"  # group 1 has been complete just as long: no second window
     assert live.next_deadline(5.0) == pytest.approx(5.0)
+
+
+def test_an_edge_arriving_cuts_the_final_passes_and_the_next_idle_flush_runs_them():
+    """The idle flush's final relinearisations (up to a minute on City10000) give way to new
+    edges: ``interrupted`` is asked before each pass; cut short, the passes run at the next idle."""
+    ds = inject(synthetic.generate("synthetic_ring"), 10, policy="random", seed=3)
+    live, clock = _live("sc", BackendSettings(update_every=10), flush=1.0)
+    for e in robot_stream(ds).edges:
+        live.offer(e, 0.0)
+        while live.fold(0.0).action == "step":
+            pass
+    asked = []
+    clock.t = 1.0
+    result = live.fold(1.0, interrupted=lambda: asked.append(1) or len(asked) > 1)  # one pass, then an edge
+    backend = live.backend
+    assert result.action == "flush" and backend.pending() == 0
+    assert backend.final_passes == 1 and backend.unconverged()
+    assert live.due(1.5) is None and live.due(2.0) == "flush"  # nothing queued, yet the passes are owed
+    clock.t = 2.0
+    assert live.fold(2.0).action == "flush"
+    assert backend.final_passes > 1 and not backend.unconverged()
+    assert live.due(10.0) is None
