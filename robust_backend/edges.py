@@ -64,18 +64,16 @@ def wrap_angle(angle: float) -> float:
     return math.pi if wrapped == -math.pi else wrapped
 
 
-def pose_xy(pose: Pose) -> np.ndarray:
-    """Planar position (x, y) of a Pose2 or Pose3."""
-    if isinstance(pose, gtsam.Pose2):
-        return np.array([pose.x(), pose.y()])
-    return np.asarray(pose.translation())[:2].copy()
-
-
 def pose_position(pose: Pose) -> np.ndarray:
     """Position: (x, y) of a Pose2, (x, y, z) of a Pose3."""
     if isinstance(pose, gtsam.Pose2):
         return np.array([pose.x(), pose.y()])
     return np.asarray(pose.translation(), dtype=float).copy()
+
+
+def pose_xy(pose: Pose) -> np.ndarray:
+    """Planar position (x, y) of a Pose2 or Pose3 (what the plots draw)."""
+    return pose_position(pose)[:2]
 
 
 def pose_vector(pose: Pose) -> np.ndarray:

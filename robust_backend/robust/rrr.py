@@ -32,7 +32,8 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   = N > 0 lets a failed intra test drop its worst link (largest chi2 in the failed solve) and test
   the rest again, up to N times, where RRR rejects the whole cluster (so an intra test costs up to
   N + 1 solves). With a window, many random outliers merge into the clusters of the true links:
-  Ring + 1000 random (window 10, drops 200), 4.5 m where RRR, SC and MM end at 15-143 m (README).
+  Ring + 1000 random (window 10, drops 200) 4.3-4.5 m on two draws where RRR ends at 95-143 m,
+  but 55-108 m on others: erratic, off by default (README "Offline evaluation").
 
 Bounded work per update (the stream never waits for a backlog): at most
 ``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
