@@ -27,12 +27,12 @@ def intra_outcome(mode, members, how: str):
     """(total chi2, per-link chi2, outcome, seconds, how it was solved) of one cluster's intra
     test asked to be solved ``how``."""
     start = time.perf_counter()
-    result, error, used = mode._intra_solve(members, how)
+    result, error, used = mode.chain.intra_solve(members, how)
     seconds = time.perf_counter() - start
     if result is None:
         return None, [], "failed", seconds, used
-    links = [2.0 * mode._lc_factor[i].error(result) for i in members]
-    good = mode.intra_verdict(members, result, error)
+    links = [2.0 * mode.chain.lc_factor[i].error(result) for i in members]
+    good = mode.chain.intra_verdict(members, result, error)
     outcome = "cluster rejected" if good is None else "".join("1" if i in good else "0" for i in members)
     return 2.0 * error, links, outcome, seconds, used
 

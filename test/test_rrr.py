@@ -2,6 +2,7 @@
 and its decisions on the live iSAM2 graph (accepted links added, revoked links removed)."""
 from __future__ import annotations
 
+import logging
 import math
 
 import gtsam
@@ -15,8 +16,8 @@ from robust_backend.edges import Edge, EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
-from robust_backend.robust import rrr
-from robust_backend.robust.base import LoopClosure, pose_key
+from robust_backend.robust import rrr, rrr_chain
+from robust_backend.robust.base import LoopClosure
 
 SIDE = 10  # poses per side of a square lap
 ODO_NOISE = (0.005, 0.005, 0.002)
@@ -409,11 +410,11 @@ def _random_chain(dim: int, n: int, seed: int):
 def test_composed_odometry_covariance_is_the_first_order_propagation_along_the_chain(dim):
     # numerical derivative of the composed relative pose with respect to each edge's noise (on the
     # right, as GTSAM's between factors take it), summed as J_k Sigma_k J_k^T: independent of the
-    # prefix-sum formula in RRRMode._composed
+    # prefix-sum formula in OdometryChain.composed
     edges, covariances = _random_chain(dim, 12, seed=dim)
     mode = make_mode("rrr", dim, {})
     for e in edges:
-        mode._add_odometry(e)
+        mode.chain.add_odometry(e)
     a, b = 3, 11
     d = 3 if dim == 2 else 6
     pose_type = gtsam.Pose2 if dim == 2 else gtsam.Pose3
@@ -439,7 +440,7 @@ def test_composed_odometry_covariance_is_the_first_order_propagation_along_the_c
             minus = pose_type.Logmap(nominal.between(composed(k, -step)))
             jac[:, j] = (plus - minus) / (2 * h)
         expected += jac @ covariances[k] @ jac.T
-    factor = mode._composed(a, b)
+    factor = mode.chain.composed(a, b)
     assert factor.measured().equals(nominal, 1e-9)
     information = factor.noiseModel().information()
     np.testing.assert_allclose(np.linalg.inv(information), expected, rtol=1e-5, atol=1e-9)
@@ -447,23 +448,23 @@ def test_composed_odometry_covariance_is_the_first_order_propagation_along_the_c
 
 def test_intra_test_with_composed_odometry_matches_the_full_chain():
     # the same chi2 and the same decisions as solving every pose of the span (RRR's own problem);
-    # the false group (0.06 rad off) bends its chain past COMPOSED_MAX_BEND: solved in full
+    # the false group (0.06 rad off) bends its chain past COMPOSED_MAX_TURN: solved in full
     ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
     backend, false, _ = run(ds, {"rrr.cluster_window": 3})
     mode = backend.mode
     iterations = mode.config["rrr.intra_iterations"]
     for cluster in mode.clusters:
         members = cluster.members
-        graph, values, _ = mode._composed_problem(members, *mode._span(members))
-        composed, error_c = mode._solve(graph, values, iterations)
-        full, error_f, _ = mode._intra_solve(members, "full")
+        graph, values, _ = mode.chain.composed_problem(members, *mode.chain.span(members))
+        composed, error_c = mode.chain.solve(graph, values, iterations)
+        full, error_f, _ = mode.chain.intra_solve(members, "full")
         assert composed.size() < full.size()
         assert 2.0 * error_c == pytest.approx(2.0 * error_f, rel=2e-2)
-        links_c = [2.0 * mode._lc_factor[i].error(composed) for i in members]
-        links_f = [2.0 * mode._lc_factor[i].error(full) for i in members]
+        links_c = [2.0 * mode.chain.lc_factor[i].error(composed) for i in members]
+        links_f = [2.0 * mode.chain.lc_factor[i].error(full) for i in members]
         np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)  # linearisation of the chain
         assert [c < mode.link_bound for c in links_c] == [c < mode.link_bound for c in links_f]
-        _, _, used = mode._intra_solve(members, "composed")
+        _, _, used = mode.chain.intra_solve(members, "composed")
         assert used == ("full" if set(members) <= set(false) else "composed")
 
 
@@ -492,22 +493,22 @@ def test_intra_test_keeps_a_pose_every_segment_so_a_long_drifting_chain_stays_co
     edges, lcs = _drifting_circle(300, seed=3)
     mode = rrr.RRRMode(2, {"rrr.cluster_window": 0})
     for edge in edges:
-        mode._add_odometry(edge)
+        mode.chain.add_odometry(edge)
     for i, edge in enumerate(lcs):
         mode._assign(LoopClosure(i, edge))
     members = list(range(len(lcs)))
-    drift = abs(mode._dead_reckoning[299].between(mode._dead_reckoning[0]).theta()
+    drift = abs(mode.chain.dead_reckoning[299].between(mode.chain.dead_reckoning[0]).theta()
                 - gtsam.Pose2(1.0, 0.0, 2.0 * math.pi / 300).theta())
     assert drift > 0.25  # the heading the chain has to take back
-    full, error_f, _ = mode._intra_solve(members, "full")
-    composed, error_c, used = mode._intra_solve(members, "composed")
+    full, error_f, _ = mode.chain.intra_solve(members, "full")
+    composed, error_c, used = mode.chain.intra_solve(members, "composed")
     assert used == "composed" and composed.size() <= full.size() // 5
     assert 2.0 * error_c == pytest.approx(2.0 * error_f, rel=2e-2)
-    links_c = [2.0 * mode._lc_factor[i].error(composed) for i in members]
-    links_f = [2.0 * mode._lc_factor[i].error(full) for i in members]
+    links_c = [2.0 * mode.chain.lc_factor[i].error(composed) for i in members]
+    links_f = [2.0 * mode.chain.lc_factor[i].error(full) for i in members]
     np.testing.assert_allclose(links_c, links_f, rtol=2e-2, atol=1e-3)
-    monkeypatch.setattr(rrr, "COMPOSED_SEGMENT", 10 ** 6)  # one edge between the touched poses
-    assert mode._intra_solve(members, "composed")[2] == "full"
+    monkeypatch.setattr(rrr_chain, "COMPOSED_SEGMENT", 10 ** 6)  # one edge between the touched poses
+    assert mode.chain.intra_solve(members, "composed")[2] == "full"
 
 
 def _three_false_singletons(offset, drop: str):
@@ -580,3 +581,57 @@ def test_the_batch_reference_decides_as_the_mode_on_the_small_world(offset, reje
     lcs = [e for e in robot_stream(ds).edges if e.kind is EdgeKind.LOOP_CLOSURE]
     mode_accepted = {(lcs[i].source, lcs[i].target) for i, d in backend.decisions.items() if d.accepted}
     assert mode_accepted == accepted
+
+
+# ------------------------------------------------------------------ the intra-test worker
+def _outcome(backend: Backend):
+    """Every decision and every keyframe's pose, exactly."""
+    decisions = {i: (d.state, d.weight) for i, d in backend.decisions.items()}
+    poses = {k: (p.x(), p.y(), p.theta()) for k, p in backend.poses().items()}
+    return decisions, poses
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_the_intra_worker_reaches_the_verdicts_of_the_mode_s_own_process(monkeypatch, every):
+    # a second process runs half of each batch of intra tests (rrr_worker): fed the same edges in
+    # the same order it solves the same problems, so the graph ends the same to the bit; with
+    # joint_every = 3 the intra tests wait for the joint test and go as one batch
+    monkeypatch.setattr(rrr, "WORKER_MIN_SPAN", 0)  # the small world's batches go to it too
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    params = {"rrr.odometry_rate": 0, "rrr.joint_every": every}
+    alone, _, _ = run(ds, {**params, "rrr.intra_worker": False})
+    split, _, _ = run(ds, params)
+    assert alone.mode.stats["intra_in_worker"] == 0
+    assert split.mode.stats["intra_in_worker"] > 0
+    assert split.mode.stats["intra_tests"] == alone.mode.stats["intra_tests"]
+    assert _outcome(split) == _outcome(alone)
+    split.mode._worker.close()
+
+
+def test_a_worker_that_dies_is_given_up_and_its_tests_run_in_the_mode(monkeypatch, caplog):
+    monkeypatch.setattr(rrr, "WORKER_MIN_SPAN", 0)
+    send = rrr.IntraWorker.run
+
+    def send_and_die(self, *args):
+        send(self, *args)
+        self._process.kill()
+
+    monkeypatch.setattr(rrr.IntraWorker, "run", send_and_die)
+    ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    alone, _, _ = run(ds, {"rrr.odometry_rate": 0, "rrr.intra_worker": False})
+    with caplog.at_level(logging.WARNING, logger="robust_backend.robust.rrr"):
+        split, _, _ = run(ds, {"rrr.odometry_rate": 0})
+    assert "the intra tests run in this process from now on" in caplog.text
+    assert split.mode._worker is None
+    assert _outcome(split) == _outcome(alone)
+
+
+def test_a_worker_that_cannot_run_a_test_says_why():
+    # a test of a loop closure the worker was never sent: its answer is an error, not a verdict
+    worker = rrr.IntraWorker(2, rrr.RRRMode(2, {}).config)
+    try:
+        worker.run([], [], [[7]])
+        with pytest.raises(rrr.WorkerFailed, match="KeyError"):
+            worker.outcomes(timeout=60.0)
+    finally:
+        worker.close()

@@ -8,7 +8,7 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good. The
   odometry between the poses the links touch (and one pose every ``COMPOSED_SEGMENT`` keyframes)
   is composed into one edge each (covariance propagated to first order; ``rrr.intra_odometry``,
-  see :meth:`RRRMode._intra_solve`): the same problem with the other poses marginalised out,
+  see :meth:`.rrr_chain.OdometryChain.intra_solve`): the same problem with the other poses marginalised out,
   solved over a tenth of the span, and solved in full where the chain has to bend too far for
   that linearisation.
 * **inter-cluster**: the surviving links, jointly with the accepted clusters (``rrr.joint_test``):
@@ -60,19 +60,19 @@ its own cluster).
 from __future__ import annotations
 
 import enum
-import functools
 import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
-import numpy as np
 
-from ..edges import Edge, Pose, tangent_dim
+from ..edges import Edge, tangent_dim
 from . import params as P
-from .base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
-                   gaussian_noise, pose_key, prior_factor)
+from .chi2 import chi2_cdf, chi2_quantile  # noqa: F401  (chi2_cdf re-exported for the tests)
+from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
+from .rrr_chain import IntraOutcome, OdometryChain
+from .rrr_worker import IntraWorker, WorkerFailed
 
 log = logging.getLogger(__name__)
 
@@ -88,18 +88,6 @@ INTRA_ODOMETRY = ("composed", "full")
 #: What a failed joint test drops before the next solve (``rrr.joint_drop``, RRRMode._inter).
 JOINT_DROPS = ("worst", "incompatible")
 
-#: A composed odometry edge that turns more than this (rad) in the intra solve, or whose chi2
-#: passes the bound of one edge, sends the test to the full chain (RRRMode._intra_solve).
-COMPOSED_MAX_TURN = 0.2
-
-#: The intra solve keeps a pose every this many keyframes of a span besides the ones the links
-#: touch, so that no composed edge is longer: a long chain that must bend (City10000: heading
-#: corrections of 1-2.5 rad over spans of thousands of keyframes) bends little over each piece,
-#: within its linearisation (City10000 + 1000 random, first 4000 keyframes: 187 of 243 intra
-#: tests kept composed, each decided as the full solve decides; with one edge between touched
-#: poses, 31 of the first 123).
-COMPOSED_SEGMENT = 10
-
 DEFAULTS: Dict[str, Any] = {
     "rrr.cluster_window": -1,  # keyframes; < 0: derived from the two rates below
     "rrr.odometry_rate": 5.0,  # Hz, Table II (real datasets; 0 for Manhattan, Ring, RingCity)
@@ -110,13 +98,19 @@ DEFAULTS: Dict[str, Any] = {
     "rrr.joint_test": "rrr",  # rrr | sum | candidates | each: see RRRMode._joint
     "rrr.joint_drop": "worst",  # worst (paper) | incompatible: see RRRMode._inter
     "rrr.joint_every": 1,  # updates between joint tests (1: every update, as RRR): see RRRMode._work
-    "rrr.intra_drops": 0,  # a failed intra test rejects the cluster (0, paper) or drops its worst link, this many times: see RRRMode._intra
+    "rrr.intra_drops": 0,  # a failed intra test rejects the cluster (0, paper) or drops its worst link, this many times: see OdometryChain.intra
     "rrr.max_clusters_per_update": 10,  # clusters entering a test per update
     "rrr.max_solves_per_update": 4,  # joint solves per update
     "rrr.retest_ratio": 0.5,  # re-test a rejected cluster once its chi2 fell below this share
-    "rrr.intra_odometry": "composed",  # composed | full: see RRRMode._intra_solve
+    "rrr.intra_odometry": "composed",  # composed | full: see OdometryChain.intra_solve
     "rrr.final_restart": True,  # the final graph also solved from odometry, as RRR's batch solve: see RRRMode
+    "rrr.intra_worker": True,  # split batches of intra tests with a second process: see RRRMode._intra_batch
 }
+
+#: A batch of intra tests goes half to the worker only when their spans add up to this many
+#: keyframes: below it the solves take less time than the messages (City10000's tests span
+#: thousands of keyframes each).
+WORKER_MIN_SPAN = 2000
 
 #: The README's parameter table (parameters.py reads it).
 DESCRIPTIONS: Dict[str, str] = {
@@ -136,6 +130,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "rrr.intra_odometry": "RRR intra test odometry: composed (first order, checked) | full (paper)",
     "rrr.final_restart": "RRR: at a flush also solve the final graph from the odometry guess, as RRR's batch "
                          "solve does, and keep the lower error (isam2.final_restart for this mode)",
+    "rrr.intra_worker": "RRR: run half of a batch of intra tests in a second process (same verdicts; "
+                        "with joint_every > 1 they wait for the joint test and run there as one batch)",
 }
 
 
@@ -162,6 +158,7 @@ _VALIDATORS = {
     "rrr.retest_ratio": lambda k, v: P.number(k, v, low=0.0, high=1.0),
     "rrr.intra_odometry": lambda k, v: P.choice(k, v, INTRA_ODOMETRY),
     "rrr.final_restart": P.boolean,
+    "rrr.intra_worker": P.boolean,
 }
 
 
@@ -169,86 +166,6 @@ def cluster_window(odometry_rate: float, place_recognition_rate: float) -> int:
     """RRR's clustering threshold in keyframes: the keyframes of 10 s of odometry per place
     recognition period (``int(10 * odometryRate / placeRecognitionRate)`` in the RRR code)."""
     return int(CLUSTER_SECONDS * odometry_rate / place_recognition_rate)
-
-
-# --------------------------------------------------------------------------------- chi2 bounds
-def _gamma_p(a: float, x: float) -> float:
-    """Regularised lower incomplete gamma P(a, x): series below a + 1, continued fraction above."""
-    if x <= 0.0:
-        return 0.0
-    log_front = -x + a * math.log(x) - math.lgamma(a)
-    if x < a + 1.0:
-        term = total = 1.0 / a
-        n = a
-        for _ in range(100000):
-            n += 1.0
-            term *= x / n
-            total += term
-            if abs(term) < abs(total) * 1e-16:
-                break
-        return min(1.0, total * math.exp(log_front))
-    tiny = 1e-300
-    b = x + 1.0 - a
-    c, d = 1.0 / tiny, 1.0 / b
-    h = d
-    for i in range(1, 100000):
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = tiny if abs(d) < tiny else d
-        c = b + an / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-16:
-            break
-    return max(0.0, 1.0 - math.exp(log_front) * h)
-
-
-def chi2_cdf(x: float, dof: float) -> float:
-    return _gamma_p(0.5 * dof, 0.5 * x)
-
-
-@functools.lru_cache(maxsize=64)
-def normal_quantile(p: float) -> float:
-    """z with Phi(z) = p, by bisection on erfc."""
-    lo, hi = -40.0, 40.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
-#: Above this many degrees of freedom the Wilson-Hilferty cube-root normal approximation is used
-#: (relative error < 1e-5 there; the exact bisection costs milliseconds at such dof).
-WILSON_HILFERTY_DOF = 1000
-
-
-@functools.lru_cache(maxsize=100000)
-def chi2_quantile(p: float, dof: int) -> float:
-    """x with P(chi2_dof <= x) = p: bisection on the exact CDF (no scipy here), or
-    Wilson-Hilferty for large dof."""
-    if not 0.0 < p < 1.0 or dof <= 0:
-        raise ValueError(f"chi2 quantile needs 0 < p < 1 and dof > 0, got p={p}, dof={dof}")
-    if dof > WILSON_HILFERTY_DOF:
-        h = 2.0 / (9.0 * dof)
-        return dof * (1.0 - h + normal_quantile(p) * math.sqrt(h)) ** 3
-    lo, hi = 0.0, dof + 10.0 * math.sqrt(2.0 * dof) + 10.0
-    while chi2_cdf(hi, dof) < p:
-        lo, hi = hi, 2.0 * hi
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if chi2_cdf(mid, dof) < p:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-12 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
 
 
 # ----------------------------------------------------------------------------------- clusters
@@ -348,25 +265,14 @@ class RRRMode(RobustMode):
         self.window: int = window
         self.quantile: float = cfg["rrr.chi2_quantile"]
         self.dof = tangent_dim(dim)
-        self.link_bound = chi2_quantile(self.quantile, self.dof - 1)
-        self._edge_bound = chi2_quantile(self.quantile, self.dof)  # one composed odometry edge
-        # odometry, indexed by ordinal (creation order) of the keyframe it creates
-        self._ordinal: Dict[int, int] = {}
-        self._keyframes: List[int] = []
-        self._keys: List[int] = []  # pose key per ordinal
-        self._dr_values = gtsam.Values()  # dead reckoning of every keyframe (intra start values)
-        self._chains: Dict[int, Tuple[int, gtsam.NonlinearFactorGraph]] = {}  # lo -> (hi, odometry lo..hi)
-        self._odometry: List[Optional[gtsam.NonlinearFactor]] = []
-        self._dead_reckoning: List[Pose] = []
-        # prefix sums for composing odometry (see _composed): sum of Ad(DR_k) Sigma_k Ad(DR_k)^T
-        # over the odometry creating ordinals 1..k, and the count of odometry not from ordinal k - 1
-        self._spread: List[np.ndarray] = []
-        self._breaks: List[int] = []
-        self._odometry_seen = 0
+        # the odometry by keyframe ordinal and the loop closures' factors: what every test solves over
+        self.chain = OdometryChain(dim, cfg)
+        self.link_bound = self.chain.link_bound
+        self._odometry_edges: List[Edge] = []  # what the chain was fed, in order (for the worker)
+        self._worker: Optional[IntraWorker] = None  # started by the first batch worth it
+        self._use_worker: bool = cfg["rrr.intra_worker"]
         # loop closures and clusters
         self._lcs: Dict[int, LoopClosure] = {}
-        self._ends: Dict[int, Tuple[int, int]] = {}  # lc -> (older, newer) ordinals
-        self._lc_factor: Dict[int, gtsam.NonlinearFactor] = {}
         self._unclustered: List[LoopClosure] = []
         self._cluster_of: Dict[int, int] = {}
         self._state: Dict[int, State] = {}
@@ -380,8 +286,8 @@ class RRRMode(RobustMode):
         self._changed: set = set()  # loop closures whose state changed since the last selection
         self._round: Optional[FinishRound] = None  # the end-of-stream round in progress
         self._updates = 0  # select() calls (rrr.joint_every)
-        self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "joint_solves": 0, "revoked": 0,
-                                      "recovered": 0}
+        self.stats: Dict[str, int] = {"intra_tests": 0, "intra_composed": 0, "intra_in_worker": 0,
+                                      "joint_solves": 0, "revoked": 0, "recovered": 0}
 
     # ------------------------------------------------------------------ RobustMode interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -401,7 +307,7 @@ class RRRMode(RobustMode):
         self._sync(view)
         self._unclustered.extend(new)
         self._cluster_pending()
-        self._close(self._newest())
+        self._close(self.chain.newest())
         if self._round is not None:  # a finish round cut short (the graph's round limit): its
             if self._round.group:    # untested candidates wait, as over-budget ones do
                 self._candidates = self._round.group + self._candidates
@@ -455,62 +361,25 @@ class RRRMode(RobustMode):
     # ----------------------------------------------------------------------------- odometry
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph has folded in since the last call (creation order)."""
-        odometry = view.odometry
-        for edge in odometry[self._odometry_seen:]:
-            self._add_odometry(edge)
-        self._odometry_seen = len(odometry)
-
-    def _add_odometry(self, edge: Edge) -> None:
-        if not self._keyframes:
-            self._new_keyframe(edge.source, None, gtsam.Pose2() if self.dim == 2 else gtsam.Pose3())
-        if edge.target in self._ordinal or edge.source not in self._ordinal:
-            log.debug("rrr: odometry %s->%s does not create a keyframe; not used in tests", edge.source, edge.target)
-            return
-        factor = between_factor(edge, gaussian_noise(edge.information), pose_key(edge.source), pose_key(edge.target))
-        source = self._ordinal[edge.source]
-        pose = self._dead_reckoning[source].compose(edge.measurement)
-        ad = pose.AdjointMap()
-        self._spread.append(self._spread[-1] + ad @ np.linalg.inv(edge.information) @ ad.T)
-        self._breaks.append(self._breaks[-1] + (source != len(self._keyframes) - 1))
-        self._new_keyframe(edge.target, factor, pose)
-
-    def _new_keyframe(self, keyframe: int, factor: Optional[gtsam.NonlinearFactor], pose: Pose) -> None:
-        if not self._keyframes:
-            self._spread.append(np.zeros((self.dof, self.dof)))
-            self._breaks.append(0)
-        self._ordinal[keyframe] = len(self._keyframes)
-        self._keyframes.append(keyframe)
-        key = pose_key(keyframe)
-        self._keys.append(key)
-        self._dr_values.insert(key, pose)
-        self._odometry.append(factor)
-        self._dead_reckoning.append(pose)
-
-    def _newest(self) -> int:
-        return len(self._keyframes) - 1
-
-    def _odometry_count(self) -> int:
-        return max(0, len(self._keyframes) - 1)
+        for edge in view.odometry[len(self._odometry_edges):]:
+            self.chain.add_odometry(edge)
+            self._odometry_edges.append(edge)
 
     # --------------------------------------------------------------------------- clustering
     def _cluster_pending(self) -> None:
         """Cluster loop closures, in arrival order, once both their keyframes have odometry."""
         waiting = []
         for lc in self._unclustered:
-            if lc.edge.source in self._ordinal and lc.edge.target in self._ordinal and not waiting:
+            if lc.edge.source in self.chain.ordinal and lc.edge.target in self.chain.ordinal and not waiting:
                 self._assign(lc)
             else:
                 waiting.append(lc)
         self._unclustered = waiting
 
     def _assign(self, lc: LoopClosure) -> None:
-        a, b = self._ordinal[lc.edge.source], self._ordinal[lc.edge.target]
-        older, newer = min(a, b), max(a, b)
+        older, newer = self.chain.add_loop_closure(lc.index, lc.edge)
         self._lcs[lc.index] = lc
-        self._ends[lc.index] = (older, newer)
         self._state[lc.index] = State.PENDING
-        e = lc.edge
-        self._lc_factor[lc.index] = between_factor(e, gaussian_noise(e.information), pose_key(e.source), pose_key(e.target))
         cluster = self._joinable(older, newer)
         if cluster is None:
             cluster = Cluster(len(self.clusters), [], newer, newer, older, older, newer)
@@ -555,10 +424,14 @@ class RRRMode(RobustMode):
         ``rrr.joint_every``-th update) joint-test the candidates; returns what changed."""
         accepted_before = set(self._accepted)
         budget = self.config["rrr.max_clusters_per_update"]
-        self._intra_closed(budget)
-        self._updates += 1
         every = self.config["rrr.joint_every"]
-        if self._updates % every:  # not this update's turn: the candidates wait
+        self._updates += 1
+        turn = self._updates % every == 0
+        if not self._defer_intra():
+            self._intra_closed(budget)
+        elif turn:  # the intra tests of the updates since the last joint test, as one batch
+            self._intra_closed(budget * every)
+        if not turn:  # not this update's turn: the candidates wait
             return self._selection(accepted_before)
         budget *= every
         group, self._candidates = self._candidates[:budget], self._candidates[budget:]
@@ -570,128 +443,95 @@ class RRRMode(RobustMode):
             self._candidates = leftover + self._candidates
         return self._selection(accepted_before)
 
-    def _intra_closed(self, budget: int) -> None:
-        """Intra-test up to ``budget`` closed clusters, oldest first."""
-        for _ in range(min(budget, len(self._closed))):
-            self._intra(self.clusters[self._closed.pop(0)])
+    def _defer_intra(self) -> bool:
+        """With ``rrr.joint_every`` > 1 and the worker allowed, the intra tests wait for the next
+        joint test (which is the first to need their verdicts) and run there as one batch, so that
+        a batch is large enough to split over the two processes. The joint tests see the same
+        candidates in the same order; only the intra verdicts are reported up to
+        ``joint_every`` - 1 updates later."""
+        return self._use_worker and self.config["rrr.joint_every"] > 1
 
-    def _intra(self, cluster: Cluster) -> None:
-        """Odometry + this cluster alone, from odometry: reject all, or drop the bad links
-        (``rrr.intra_drops``: first drop the worst link and test again, that many times)."""
+    def _intra_closed(self, budget: int) -> None:
+        """Intra-test up to ``budget`` closed clusters, oldest first (a batch: _intra_batch)."""
+        batch = [self.clusters[self._closed.pop(0)] for _ in range(min(budget, len(self._closed)))]
+        for cluster, outcome in zip(batch, self._intra_batch(batch)):
+            self._intra_decided(cluster, outcome)
+
+    def _intra_batch(self, batch: List[Cluster]) -> List[IntraOutcome]:
+        """Each cluster's intra test (odometry + the cluster alone, from odometry: OdometryChain.intra),
+        the batch split between this process and the worker (rrr_worker) when it is worth it:
+        the same verdicts either way. A worker that fails is given up; its share runs here."""
+        remote = self._worker_share(batch)
+        if remote:
+            try:
+                worker = self._worker_for_batch()
+                lcs = [(i, self._lcs[i].edge) for k in remote for i in batch[k].members
+                       if i not in worker.loop_closures_sent]
+                worker.run(self._odometry_edges[worker.odometry_sent:], lcs, [batch[k].members for k in remote])
+            except WorkerFailed as err:
+                self._give_up_worker(err)
+                remote = []
+        outcomes: List[Optional[IntraOutcome]] = [None] * len(batch)
+        for k, cluster in enumerate(batch):
+            if k not in remote:
+                outcomes[k] = self.chain.intra(cluster.members)
+        if remote:
+            try:
+                for k, outcome in zip(remote, self._worker.outcomes()):
+                    outcomes[k] = outcome
+                self.stats["intra_in_worker"] += len(remote)
+            except WorkerFailed as err:
+                self._give_up_worker(err)
+        return [o if o is not None else self.chain.intra(c.members) for o, c in zip(outcomes, batch)]
+
+    def _worker_share(self, batch: List[Cluster]) -> List[int]:
+        """Which of the batch go to the worker (positions): none unless there are two or more and
+        their spans add up to WORKER_MIN_SPAN keyframes (smaller batches take less time than the
+        messages); else a greedy split of the spans (the solve's size) into two equal loads."""
+        if not self._use_worker or len(batch) < 2:
+            return []
+        sizes = [(lambda lo_hi: lo_hi[1] - lo_hi[0] + 1)(self.chain.span(c.members)) for c in batch]
+        if sum(sizes) < WORKER_MIN_SPAN:
+            return []
+        here = there = 0
+        remote = []
+        for k in sorted(range(len(batch)), key=lambda k: -sizes[k]):
+            if there < here:
+                remote.append(k)
+                there += sizes[k]
+            else:
+                here += sizes[k]
+        return sorted(remote)
+
+    def _worker_for_batch(self) -> IntraWorker:
+        if self._worker is None:
+            self._worker = IntraWorker(self.dim, self.config)
+        return self._worker
+
+    def _give_up_worker(self, err: Exception) -> None:
+        log.warning("rrr: %s; the intra tests run in this process from now on", err)
+        if self._worker is not None:
+            self._worker.close()
+        self._worker = None
+        self._use_worker = False
+
+    def _intra_decided(self, cluster: Cluster, outcome: IntraOutcome) -> None:
+        """Apply an intra verdict: reject the whole cluster, or keep its good links as a candidate."""
         self.stats["intra_tests"] += 1
-        members = list(cluster.members)
-        result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
-        good = self.intra_verdict(members, result, error)
-        drops = self.config["rrr.intra_drops"]
-        while not good and result is not None and len(members) > 1 and drops > 0:
-            drops -= 1
-            members.remove(max(members, key=lambda i: self._lc_factor[i].error(result)))
-            result, error, _ = self._intra_solve(members, self.config["rrr.intra_odometry"])
-            good = self.intra_verdict(members, result, error)
-        if not good:
+        self.stats["intra_composed"] += outcome.composed
+        if not outcome.good:
             self._kill(cluster)
             return
+        good = outcome.good
         cluster.good = good
         for i in cluster.members:
             if i not in good:
                 self._set(i, State.REJECTED)
-        cluster.span = self._span(cluster.good)
+        cluster.span = self.chain.span(cluster.good)
         cluster.links = gtsam.NonlinearFactorGraph()
-        self._add_links(cluster.links, good)
+        self.chain.add_links(cluster.links, good)
         cluster.state = ClusterState.CANDIDATE
         self._candidates.append(cluster.id)
-
-    def intra_verdict(self, members: Sequence[int], result: Optional[gtsam.Values], error: float) -> Optional[List[int]]:
-        """The intra test's decision on a cluster's solve: None when the whole cluster fails (no
-        solution, or its total chi2 over the bound), else its links within the per-link bound."""
-        if result is None:
-            return None
-        edges = self._odometry_count() + len(members)  # RRR: every odometry edge + the cluster
-        if 2.0 * error > chi2_quantile(self.quantile, self.dof * edges - 1):
-            return None
-        return [i for i in members if 2.0 * self._lc_factor[i].error(result) < self.link_bound]
-
-    def _intra_solve(self, members: Sequence[int], how: str) -> Tuple[Optional[gtsam.Values], float, str]:
-        """Solve the intra test's problem (odometry over the cluster's span + its links, from dead
-        reckoning): the result, the graph's error there, and how it was solved.
-
-        ``how`` = ``full``: every pose of the span and every odometry edge, as RRR solves it.
-        ``composed``: only the poses the links touch, the span's ends and one every
-        ``COMPOSED_SEGMENT`` keyframes; the odometry between two of them is one edge, composed
-        along the chain with its covariance propagated to first order (:meth:`_composed`): the
-        full problem with the other poses marginalised out,
-        exact for the problem linearised at dead reckoning, where the test starts. The solve
-        shrinks from the span (City10000: thousands of poses) to a tenth of it. The solution is
-        kept only when every composed edge stayed within its own noise (chi2 under one edge's
-        bound) and turned less than ``COMPOSED_MAX_TURN``; otherwise the chain had to bend beyond
-        what its linearisation covers and the full problem is solved instead (Bicocca 0.500 with
-        100 outliers: 16 of 105 clusters decided otherwise when the composed solve was always kept)."""
-        iterations = self.config["rrr.intra_iterations"]
-        lo, hi = self._span(members)
-        if how == "composed" and self._breaks[hi] == self._breaks[lo]:  # one straight chain
-            graph, values, composed = self._composed_problem(members, lo, hi)
-            result, error = self._solve(graph, values, iterations)
-            if result is not None and not any(self._bent(f, result) for f in composed):
-                self.stats["intra_composed"] += 1
-                return result, error, "composed"
-        graph = self._chain(lo, hi, self._dead_reckoning[lo])
-        self._add_links(graph, members)
-        result, error = self._solve(graph, self._subset(self._dr_values, [(lo, hi)]), iterations)
-        return result, error, "full"
-
-    def _composed_problem(self, members: Sequence[int], lo: int, hi: int):
-        """The intra problem over the poses the links touch and the segment poses (see
-        _intra_solve): graph, start
-        values, and the composed odometry edges in it."""
-        ends = {k for i in members for k in self._ends[i]}
-        touched = sorted(ends.union(range(lo, hi, COMPOSED_SEGMENT), (hi,)))
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(self._anchor(lo, self._dead_reckoning[lo]))
-        values = gtsam.Values()
-        values.insert(self._keys[lo], self._dead_reckoning[lo])
-        composed = []
-        for a, b in zip(touched, touched[1:]):
-            if b == a + 1:
-                graph.add(self._odometry[b])
-            else:
-                composed.append(self._composed(a, b))
-                graph.add(composed[-1])
-            values.insert(self._keys[b], self._dead_reckoning[b])
-        self._add_links(graph, members)
-        return graph, values, composed
-
-    def _add_links(self, graph: gtsam.NonlinearFactorGraph, members: Sequence[int]) -> None:
-        """The loop closures' factors into a test's graph."""
-        for i in members:
-            graph.add(self._lc_factor[i])
-
-    def _bent(self, factor: gtsam.NonlinearFactor, result: gtsam.Values) -> bool:
-        """Whether a composed edge bent too far in ``result`` for its linearisation (_intra_solve):
-        beyond the chi2 bound of one edge (the correction is not within the chain's own noise) or
-        by more than COMPOSED_MAX_TURN radians."""
-        if 2.0 * factor.error(result) > self._edge_bound:
-            return True
-        a, b = factor.keys()
-        if self.dim == 2:
-            change = factor.measured().between(result.atPose2(a).between(result.atPose2(b)))
-            return abs(change.theta()) > COMPOSED_MAX_TURN
-        change = factor.measured().between(result.atPose3(a).between(result.atPose3(b)))
-        return float(np.linalg.norm(gtsam.Rot3.Logmap(change.rotation()))) > COMPOSED_MAX_TURN
-
-    def _composed(self, a: int, b: int) -> gtsam.NonlinearFactor:
-        """The odometry from ordinal a to b (a straight chain) as one edge: dead reckoning's relative
-        pose, and the covariance of composing the chain, to first order. With the noise on the right
-        (GTSAM's between factors), Sigma_ab = sum_k Ad(T_kb^-1) Sigma_k Ad(T_kb^-1)^T over the edges
-        k = a+1..b, and Ad(T_kb^-1) = Ad(DR_b)^-1 Ad(DR_k): a difference of the prefix sums kept in
-        ``_spread``, turned into b's frame, so O(1) per edge whatever the chain's length."""
-        to_b = self._dead_reckoning[b].inverse().AdjointMap()
-        covariance = to_b @ (self._spread[b] - self._spread[a]) @ to_b.T
-        covariance = 0.5 * (covariance + covariance.T)
-        measurement = self._dead_reckoning[a].between(self._dead_reckoning[b])
-        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
-        if self.dim == 2:
-            return gtsam.BetweenFactorPose2(self._keys[a], self._keys[b], measurement, noise)
-        return gtsam.BetweenFactorPose3(self._keys[a], self._keys[b], measurement, noise)
 
     def _kill(self, cluster: Cluster) -> None:
         cluster.state = ClusterState.DEAD
@@ -800,7 +640,7 @@ class RRRMode(RobustMode):
         ranges = tuple((min(spans[i][0] for i in piece), max(spans[i][1] for i in piece)) for piece in pieces)
         start = starts.get(ranges) if starts is not None else None
         if start is None:
-            start = self._initial(ranges, estimate)
+            start = self.chain.initial(ranges, estimate)
             if starts is not None:
                 starts[ranges] = start
         values, anchors = start
@@ -808,13 +648,13 @@ class RRRMode(RobustMode):
         involved: List[int] = []
         piece_of: Dict[int, int] = {}
         for n, (piece, (lo, hi)) in enumerate(zip(pieces, ranges)):
-            graph.push_back(self._chain(lo, hi, anchors[n], cache=True))
+            graph.push_back(self.chain.chain(lo, hi, anchors[n], cache=True))
             for i in piece:
                 cid = ids[i]
                 involved.append(cid)
                 piece_of[cid] = n
                 graph.push_back(self.clusters[cid].links)  # its good links, in order
-        result, error = self._solve(graph, values, self.config["rrr.joint_iterations"])
+        result, error = self.chain.solve(graph, values, self.config["rrr.joint_iterations"])
         if result is None:
             return JointResult({c: math.inf for c in involved}, {c: len(self.clusters[c].good) for c in involved},
                                {c: math.inf for c in involved}, piece_of, math.inf, False)
@@ -824,13 +664,13 @@ class RRRMode(RobustMode):
         best_link = {c: math.inf for c in involved}
         for c in candidates:
             if c in errors:
-                best_link[c] = min(2.0 * self._lc_factor[lc].error(result) for lc in self.clusters[c].good)
+                best_link[c] = min(2.0 * self.chain.lc_factor[lc].error(result) for lc in self.clusters[c].good)
         links = {c: len(self.clusters[c].good) for c in involved}
         total = 2.0 * error
         n_links = sum(links.values())
         all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
         ok = (sum(errors.values()) < self._set_bound(n_links)
-              and total < chi2_quantile(self.quantile, self.dof * (self._odometry_count() + all_links) - 1))
+              and total < chi2_quantile(self.quantile, self.dof * (self.chain.odometry_count() + all_links) - 1))
         test = self.config["rrr.joint_test"]
         if ok and test == "rrr":
             ok = all(best_link[c] < self.link_bound for c in candidates)
@@ -887,99 +727,6 @@ class RRRMode(RobustMode):
         return Selection(add=add, remove=remove, decided=decided)
 
     # ----------------------------------------------------------------------------- helpers
-    def _span(self, members: Sequence[int]) -> Tuple[int, int]:
-        return min(self._ends[i][0] for i in members), max(self._ends[i][1] for i in members)
-
-    def _chain(self, lo: int, hi: int, anchor: Pose, cache: bool = False) -> gtsam.NonlinearFactorGraph:
-        """The odometry between ordinals lo and hi, the pose at lo held at ``anchor`` (the gauge;
-        chi2 does not depend on it). ``cache``: keep the odometry part for the next call from the
-        same lo (a joint piece is solved again and again, and grows; factors are shared, not copied)."""
-        built, odometry = self._chains.get(lo, (lo, None)) if cache else (lo, None)
-        if odometry is None or built != hi:
-            previous = odometry if odometry is not None and built < hi else None
-            odometry = gtsam.NonlinearFactorGraph()
-            if previous is not None:  # the same span grown (new poses): extend a copy
-                odometry.push_back(previous)
-            else:
-                built = lo
-            for k in range(built + 1, hi + 1):
-                odometry.add(self._odometry[k])
-            if cache:
-                self._chains.pop(lo, None)
-                if len(self._chains) >= 8:
-                    self._chains.pop(next(iter(self._chains)))
-                self._chains[lo] = (hi, odometry)
-        graph = gtsam.NonlinearFactorGraph()
-        graph.push_back(odometry)
-        graph.add(self._anchor(lo, anchor))
-        return graph
-
-    def _anchor(self, ordinal: int, pose: Pose) -> gtsam.NonlinearFactor:
-        """A tight prior holding a test's first pose (the gauge; chi2 does not depend on it)."""
-        key = self._keys[ordinal]
-        noise = gtsam.noiseModel.Isotropic.Sigma(self.dof, 1e-6)
-        return prior_factor(key, pose, noise)
-
-    def _subset(self, source: gtsam.Values, ranges: Sequence[Tuple[int, int]]) -> gtsam.Values:
-        """The poses of ordinals lo..hi (each range) that ``source`` holds: a copy with the other keys
-        erased when that is most of it (one C++ copy instead of a Python insert per pose)."""
-        wanted = sum(hi - lo + 1 for lo, hi in ranges)
-        if 8 * wanted >= source.size():
-            values = gtsam.Values(source)
-            outside, start = [], 0  # the keyframes between and around the ranges
-            for lo, hi in sorted(ranges):
-                outside.extend(self._keys[start:lo])
-                start = hi + 1
-            outside.extend(self._keys[start:])
-            for key in outside:
-                if values.exists(key):
-                    values.erase(key)
-            if values.size() != wanted:  # the source lacks some or has other keys: by set
-                keep = {key for lo, hi in ranges for key in self._keys[lo:hi + 1]}
-                for key in values.keys():
-                    if key not in keep:
-                        values.erase(key)
-            return values
-        values = gtsam.Values()
-        read = source.atPose2 if self.dim == 2 else source.atPose3
-        for lo, hi in ranges:
-            for key in self._keys[lo:hi + 1]:
-                if source.exists(key):
-                    values.insert(key, read(key))
-        return values
-
-    def _initial(self, ranges: Sequence[Tuple[int, int]], estimate: gtsam.Values) -> Tuple[gtsam.Values, List[Pose]]:
-        """Start values of the pieces (ordinal ranges lo..hi) from the live estimate (poses it does
-        not have yet follow odometry from the previous one); and each piece's start pose at lo."""
-        values = self._subset(estimate, ranges)
-        read = values.atPose2 if self.dim == 2 else values.atPose3
-        if values.size() < sum(hi - lo + 1 for lo, hi in ranges):
-            for lo, hi in ranges:
-                for k in range(lo, hi + 1):
-                    key = self._keys[k]
-                    if values.exists(key):
-                        continue
-                    if k > lo:
-                        pose = read(self._keys[k - 1]).compose(self._dead_reckoning[k - 1].between(self._dead_reckoning[k]))
-                    else:
-                        pose = self._dead_reckoning[k]
-                    values.insert(key, pose)
-        return values, [read(self._keys[lo]) for lo, _ in ranges]
-
-    def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               iterations: int) -> Tuple[Optional[gtsam.Values], float]:
-        """Gauss-Newton from ``values`` (not modified); the result and the graph's error there."""
-        params = gtsam.GaussNewtonParams()
-        params.setMaxIterations(iterations)
-        params.setRelativeErrorTol(1e-4)
-        try:
-            optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
-            result = optimizer.optimize()
-            return result, optimizer.error()
-        except RuntimeError as err:  # indeterminant system and the like: the test fails
-            log.warning("rrr: solve failed: %s", err)
-            return None, math.inf
-
     def _chi2_at(self, members: Sequence[int], estimate: gtsam.Values) -> Optional[float]:
         """Summed chi2 of loop closures at ``estimate`` (None when a pose is not in it yet)."""
         total = 0.0
@@ -987,5 +734,5 @@ class RRRMode(RobustMode):
             e = self._lcs[i].edge
             if not (estimate.exists(pose_key(e.source)) and estimate.exists(pose_key(e.target))):
                 return None
-            total += 2.0 * self._lc_factor[i].error(estimate)
+            total += 2.0 * self.chain.lc_factor[i].error(estimate)
         return total
