@@ -344,7 +344,7 @@ class Backend:
         changes by less than final_error_tolerance of itself (at most final_relinearizations);
         the number of passes run, and whether ``interrupted`` cut them short."""
         done = 0
-        before = self._translations()
+        before = self._positions()
         objective = self.objective()
         for _ in range(self.settings.final_relinearizations):
             if interrupted is not None and interrupted():
@@ -352,7 +352,7 @@ class Backend:
             if not self._relinearize_all():
                 break
             done += 1
-            after = self._translations()
+            after = self._positions()
             moved = _largest_move(before, after)
             before = after
             previous, objective = objective, self.objective()
@@ -423,9 +423,12 @@ class Backend:
             start.insert(extra)
         return start
 
-    def _translations(self) -> Dict[int, np.ndarray]:
-        """Every keyframe's position (x, y[, z]): what the convergence test of the final passes watches."""
-        return {k: np.asarray(p.translation(), dtype=float) for k, p in self.poses().items()}
+    def _positions(self) -> np.ndarray:
+        """Every pose's position (x, y[, z]), one row per pose in key order (one vectorised read):
+        what the convergence test of the final passes watches."""
+        if self.dim == 2:
+            return gtsam.utilities.extractPose2(self._estimate)[:, :2]
+        return gtsam.utilities.extractPose3(self._estimate)[:, 9:]
 
     def _relinearize_all(self) -> bool:
         """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
@@ -803,11 +806,11 @@ def _text(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}"
 
 
-def _largest_move(before: Dict[int, np.ndarray], after: Dict[int, np.ndarray]) -> float:
-    """The largest distance a keyframe moved between two estimates (keyframes in both)."""
-    common = [k for k in after if k in before]
-    if not common:
+def _largest_move(before: np.ndarray, after: np.ndarray) -> float:
+    """The largest distance a pose moved between two estimates of the same poses (rows of
+    :meth:`Backend._positions`); infinite when they do not hold the same poses."""
+    if before.shape != after.shape:
+        return math.inf
+    if not before.size:
         return 0.0
-    a = np.array([after[k] for k in common])
-    b = np.array([before[k] for k in common])
-    return float(np.max(np.linalg.norm(a - b, axis=1)))
+    return float(np.max(np.linalg.norm(after - before, axis=1)))

@@ -34,6 +34,9 @@ Loop closures are grouped into clusters as they arrive; a cluster is tested once
   N + 1 solves). With a window, many random outliers merge into the clusters of the true links:
   Ring + 1000 random (window 10, drops 200) 4.3-4.5 m on two draws where RRR ends at 95-143 m,
   but 55-108 m on others: erratic, off by default (README "Offline evaluation").
+* the intra tests of a batch (one update's; with ``rrr.joint_every`` > 1 those of all updates
+  since the last joint test, which is the first to need their verdicts) are split with a worker
+  process (:mod:`.rrr_worker`, ``rrr.intra_worker``): the same verdicts, on both cores.
 
 Bounded work per update (the stream never waits for a backlog): at most
 ``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of

@@ -3,10 +3,10 @@
 GTSAM's solves hold Python's GIL (two threads take twice as long as one), so the parallel part
 has to be a process. The worker holds its own :class:`~.rrr_chain.OdometryChain`, fed the same
 odometry and loop-closure edges in the same order as the mode's (they pickle exactly), so it
-reaches the same verdicts bit for bit; a batch is one message out and one back. It is a plain
-``python -c`` child (not ``multiprocessing``'s spawn, which would
-re-import the parent's ``__main__``: the node's executable, pytest) running :func:`main` over a socket pair
-handed down as a file descriptor. Its end is EOF on that socket: it exits with its parent.
+reaches the same verdicts bit for bit; a batch is one message out and one back. The child is a
+plain ``python -c`` running :func:`main` on a socket handed down as a file descriptor (not
+``multiprocessing``'s spawn, which re-imports the parent's ``__main__``: the node's executable,
+pytest). EOF on that socket ends it: it exits with its parent.
 
 Any trouble (the child cannot start, dies, answers with an error or not in WORKER_TIMEOUT) is a
 :class:`WorkerFailed`; the mode then runs everything in its own process (RRRMode._intra_batch).
