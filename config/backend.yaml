@@ -98,3 +98,5 @@
       intra_odometry: "composed"
       # [ro] RRR: at a flush also solve the final graph from the odometry guess, as RRR's batch solve does, and keep the lower error (isam2.final_restart for this mode)
       final_restart: true
+      # [ro] RRR: run half of a batch of intra tests in a second process (same verdicts; with joint_every > 1 they wait for the joint test and run there as one batch)
+      intra_worker: true

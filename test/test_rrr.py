@@ -114,7 +114,7 @@ def test_window_derived_from_the_two_rates_as_rrr_documents():
 @pytest.mark.parametrize("params", [
     {"rrr.place_recognition_rate": 0}, {"rrr.odometry_rate": -1}, {"rrr.chi2_quantile": 1.0},
     {"rrr.cluster_window": 2.5}, {"rrr.max_solves_per_update": 0}, {"rrr.windw": 3},
-    {"rrr.joint_test": "maybe"}, {"rrr.final_restart": "maybe"}, {"rrr.intra_drops": -1},
+    {"rrr.joint_test": "maybe"}, {"rrr.final_restart": "maybe"}, {"rrr.intra_drops": -1}, {"rrr.intra_worker": "maybe"},
 ])
 def test_bad_parameters_are_refused(params):
     with pytest.raises(ValueError):
