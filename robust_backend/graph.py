@@ -166,6 +166,7 @@ class Backend:
         self.faults: List[str] = []  # one line per solver fault (rolled back), newest last
         self._tx: Optional[_Transaction] = None
         self._relinearized_at = 0  # self.updates at the last final relinearization
+        self._mode_unfinished = False  # a flush's finish rounds were cut short (flush)
         self.final_passes = 0  # full relinearisations the last flush ran (diagnostics)
         self.restart_objective: Optional[Tuple[float, float]] = None  # (kept, from odometry) at the last restart
 
@@ -286,9 +287,11 @@ class Backend:
         return len(self._queue)
 
     def unconverged(self) -> bool:
-        """The graph changed since the last final relinearisations ran to the end (an interrupted
-        flush leaves this set: the next idle flush runs them again)."""
-        return bool(self.settings.final_relinearizations) and self.updates != self._relinearized_at
+        """The graph changed since the last final relinearisations ran to the end, or the mode's
+        finish rounds were cut short (an interrupted flush leaves this set: the next idle flush
+        runs them again)."""
+        return self._mode_unfinished or (bool(self.settings.final_relinearizations)
+                                         and self.updates != self._relinearized_at)
 
     def complete_groups(self) -> int:
         """Queued groups that are known to be complete (a later group has started)."""
@@ -306,14 +309,18 @@ class Backend:
         """Fold everything queued (end of a stream, or the live node's idle timeout), let the mode
         finish, then converge the estimate (``final_relinearizations`` full relinearisations).
 
-        ``interrupted`` (live: new edges are waiting) is asked before every final relinearisation:
-        when it says so the passes stop at the estimate of the last one (a pass is one batch step,
-        City10000 0.5 s, where all of them take up to a minute), and the next flush runs them again."""
+        ``interrupted`` (live: new edges are waiting) is asked between the rounds of the mode's
+        finish and before every final relinearisation: when it says so the flush stops there (a finish
+        round is one bounded slice, City10000 RRR up to ~3 s, where all of them take 70-100 s; a
+        pass is one batch step, 0.5 s, where all of them take up to a minute), and the next flush
+        runs the rest (RRR folds a cut round's candidates back into its queue at the next update)."""
         reports = []
         while self._queue:
             reports.append(self._update(self._queue[0][0]))
-        reports.extend(self._finish_mode())
-        reports.extend(self._final_relinearization(interrupted))
+        finished, cut = self._finish_mode(interrupted)
+        reports.extend(finished)
+        if not cut:
+            reports.extend(self._final_relinearization(interrupted))
         return reports
 
     def _final_relinearization(self, interrupted: Optional[Callable[[], bool]] = None) -> List[UpdateReport]:
@@ -511,11 +518,16 @@ class Backend:
         return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
                             time.perf_counter() - start, changed, self._faults_since(faults))
 
-    def _finish_mode(self) -> List[UpdateReport]:
+    def _finish_mode(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[List[UpdateReport], bool]:
         """End of a stream: apply what the mode still has to decide (RRR's open clusters), one
-        selection per round, until it has nothing left (or MAX_FINISH_ROUNDS)."""
+        selection per round, until it has nothing left (or MAX_FINISH_ROUNDS); the reports, and
+        whether ``interrupted`` cut the rounds short."""
         reports = []
-        for _ in range(MAX_FINISH_ROUNDS):
+        self._mode_unfinished = False
+        for rounds in range(MAX_FINISH_ROUNDS):
+            if rounds and interrupted is not None and interrupted():  # asked between rounds only
+                self._mode_unfinished = True
+                return reports, True
             start = time.perf_counter()
             view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
             selection = self.mode.finish(view)
@@ -528,7 +540,7 @@ class Backend:
             self.updates += 1
             reports.append(UpdateReport(self._next_group, 0, len(selection.add), len(selection.remove),
                                         time.perf_counter() - start, changed, self._faults_since(faults)))
-        return reports
+        return reports, False
 
     def _apply(self, graph, values, selection: Selection, touched: List[int], odometry: List[Edge] = ()) -> List[int]:
         """One iSAM2 update (see :meth:`_apply_unsafe`) that never raises.

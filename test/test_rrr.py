@@ -635,3 +635,33 @@ def test_a_worker_that_cannot_run_a_test_says_why():
             worker.outcomes(timeout=60.0)
     finally:
         worker.close()
+
+
+def test_a_flush_cut_between_finish_rounds_owes_the_rest_and_the_next_flush_ends_it():
+    # live, new edges cut an idle flush short (Backend.flush(interrupted)): RRR's finish rounds
+    # (City10000: 70-100 s in all) stop between two, the rest is still owed (unconverged), and the
+    # next flush ends it with the decisions and poses of a flush that was never cut
+    C = [(85 + i, 45 + i) for i in range(3)]  # a second cluster still open when the stream ends
+    ds = world(90, A + B + C, F, gtsam.Pose2(1.2, 0.6, 0.06))
+    params = {"rrr.cluster_window": 3, "rrr.max_clusters_per_update": 1, "rrr.max_solves_per_update": 1}
+
+    def fed() -> Backend:
+        backend = Backend(make_mode("rrr", 2, params), BackendSettings(dim=2, update_every=4))
+        for edge in robot_stream(ds).edges:
+            backend.submit(edge)
+            while backend.step() is not None:
+                pass
+        return backend
+
+    whole = fed()
+    whole.flush()
+    cut = fed()
+    asked = []
+    cut.flush(interrupted=lambda: asked.append(1) or True)
+    assert asked == [1]  # one round ran; asked before the second
+    assert cut.unconverged() and cut.final_passes == 0
+    assert any(d.state is State.PENDING for d in cut.decisions.values())
+    cut.flush()
+    assert not cut.unconverged()
+    assert not any(d.state is State.PENDING for d in cut.decisions.values())
+    assert _outcome(cut) == _outcome(whole)
