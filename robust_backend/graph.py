@@ -20,6 +20,10 @@ import gtsam
 import numpy as np
 
 from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
+from . import child, final_restart
+from .final_restart import RestartAside
+from .passes import (MAX_ESTIMATE, SolverFault, converge, error_text as _text, estimate_is_sane, fresh_isam,
+                     new_isam, pose_positions)
 from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
                           gaussian_noise, pose_key, prior_factor)
 
@@ -49,12 +53,7 @@ REJECT_REASONS = (
 MAX_TRANSLATION = 1e3  # m, of a relative pose
 MAX_INFORMATION = 1e12  # largest eigenvalue of an edge's information
 # An update whose estimate is not finite or leaves this box (m) is a solver fault: rolled back.
-MAX_ESTIMATE = 1e9
 MAX_KEYFRAME_ID = 2 ** 56 - 1  # a GTSAM symbol's index has 56 bits
-
-
-class SolverFault(RuntimeError):
-    """An iSAM2 update that failed or produced an unusable estimate (rolled back, solver_error)."""
 
 
 @dataclass
@@ -171,10 +170,7 @@ class Backend:
         self.restart_objective: Optional[Tuple[float, float]] = None  # (kept, from odometry) at the last restart
 
     def _new_isam(self) -> gtsam.ISAM2:
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.settings.relinearize_threshold)
-        params.relinearizeSkip = self.settings.relinearize_skip
-        return gtsam.ISAM2(params)
+        return new_isam(self.settings.relinearize_threshold, self.settings.relinearize_skip)
 
     @property
     def dim(self) -> int:
@@ -331,10 +327,16 @@ class Backend:
             return []
         start = time.perf_counter()
         faults = len(self.faults)
-        done, cut = self._converge(interrupted)
-        if not cut and (self.settings.final_restart or self.mode.final_restart):
-            passes, cut = self._restart_from_odometry(interrupted)
-            done += passes
+        restart = self.settings.final_restart or self.mode.final_restart
+        aside = self._restart_aside() if restart else None
+        try:
+            done, cut = self._converge(interrupted)
+            if not cut and restart:
+                passes, cut = self._restart_from_odometry(interrupted, aside)
+                done += passes
+        finally:
+            if aside is not None:
+                aside.close()
         self.final_passes = done
         if not cut:  # converged: nothing to do until the graph changes
             self._relinearized_at = self.updates
@@ -350,36 +352,55 @@ class Backend:
         """Full relinearisations until no keyframe moves more than final_tolerance or the objective
         changes by less than final_error_tolerance of itself (at most final_relinearizations);
         the number of passes run, and whether ``interrupted`` cut them short."""
-        done = 0
-        before = self._positions()
-        objective = self.objective()
-        for _ in range(self.settings.final_relinearizations):
-            if interrupted is not None and interrupted():
-                return done, True
-            if not self._relinearize_all():
-                break
-            done += 1
-            after = self._positions()
-            moved = _largest_move(before, after)
-            before = after
-            previous, objective = objective, self.objective()
-            if moved <= self.settings.final_tolerance:
-                break
-            if abs(previous - objective) <= self.settings.final_error_tolerance * max(abs(previous), 1.0):
-                break
-        return done, False
+        s = self.settings
+        return converge(self._relinearize_all, self._positions, self.objective, s.final_relinearizations,
+                        s.final_tolerance, s.final_error_tolerance, interrupted)
 
-    def _restart_from_odometry(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[int, bool]:
+    def _restart_aside(self) -> Optional[RestartAside]:
+        """The restart from odometry started in a second process, to run beside the incremental
+        estimate's own passes (final_restart.py: the same result to the bit); None when it stays
+        here (a small graph, a mode that refreshes its factors, factors that do not pickle)."""
+        current = self.isam.getFactorsUnsafe()
+        if current.size() < final_restart.MIN_FACTORS or type(self.mode).refresh is not RobustMode.refresh:
+            return None
+        graph = gtsam.NonlinearFactorGraph()
+        for slot in range(current.size()):
+            if current.exists(slot):
+                graph.add(current.at(slot))
+        s = self.settings
+        try:
+            return RestartAside(graph, self._odometry_guess(), self.dim, self.mode.objective_offset(self._in_graph),
+                                (s.relinearize_threshold, s.relinearize_skip),
+                                (s.final_relinearizations, s.final_tolerance, s.final_error_tolerance))
+        except Exception as err:  # SC's Python factors do not pickle; no process to start
+            log.debug("final restart from odometry in this process: %s", _text(err))
+            return None
+
+    def _restart_from_odometry(self, interrupted: Optional[Callable[[], bool]] = None,
+                               aside: Optional[RestartAside] = None) -> Tuple[int, bool]:
         """Solve the same factors again from the odometry guess (as a batch solver starts: poses
         composed along odometry, a mode's own variables at their initial values), converge it like
         the incremental estimate, and keep whichever has the lower objective (``objective``).
+        ``aside``: it was solved in a second process meanwhile, only its answer is taken here.
         The passes run (the rebuild counts as one), and whether ``interrupted`` cut them short."""
         kept = (self.isam, self._theta_ref, self._estimate, self._lc_factor_indices)
         kept_mode, kept_objective = self.mode.state(), self.objective()
+        answer = None
+        if aside is not None:
+            try:
+                answer = aside.result(interrupted)
+                if answer is None:
+                    return 0, True
+            except SolverFault as err:
+                self._fault(f"final restart from odometry failed, kept the incremental estimate: {err}")
+                return 0, False
+            except child.ChildFailed as err:
+                log.warning("final restart from odometry: %s; solved in this process instead", err)
         try:
             current = self.isam.getFactorsUnsafe()
             factors = {slot: current.at(slot) for slot in range(current.size()) if current.exists(slot)}
-            start = self._odometry_guess()
+            # the second process's answer: its last linearisation point, where the same rebuild gives its state
+            start = answer[0] if answer is not None else self._odometry_guess()
             rebuilt = self._rebuild(factors, start, self._lc_factor_indices)
             if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
@@ -389,7 +410,12 @@ class Backend:
         self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
         self._refresh_mode()
         self._poses = None
-        converged, cut = self._converge(interrupted)
+        if answer is not None:
+            converged, cut = answer[1], False
+            for fault in answer[2]:
+                self._fault(fault)
+        else:
+            converged, cut = self._converge(interrupted)
         passes = 1 + converged
         self.restart_objective = (kept_objective, self.objective())
         keep_restart = self.restart_objective[1] < kept_objective
@@ -431,11 +457,8 @@ class Backend:
         return start
 
     def _positions(self) -> np.ndarray:
-        """Every pose's position (x, y[, z]), one row per pose in key order (one vectorised read):
-        what the convergence test of the final passes watches."""
-        if self.dim == 2:
-            return gtsam.utilities.extractPose2(self._estimate)[:, :2]
-        return gtsam.utilities.extractPose3(self._estimate)[:, 9:]
+        """Every pose's position, one row per pose: what the convergence test of the final passes watches."""
+        return pose_positions(self._estimate, self.dim)
 
     def _relinearize_all(self) -> bool:
         """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
@@ -464,17 +487,11 @@ class Backend:
         graph = gtsam.NonlinearFactorGraph()
         for slot in sorted(factors):
             graph.add(factors[slot])
-        values = gtsam.Values(estimate)
-        used = set(graph.keyVector())
-        for key in list(values.keys()):
-            if key not in used:
-                values.erase(key)
-        isam = self._new_isam()
-        theta_ref = isam.getLinearizationPoint()
-        result = isam.update(graph, values)
+        isam, theta_ref, result, estimate = fresh_isam(graph, estimate, self.settings.relinearize_threshold,
+                                                       self.settings.relinearize_skip)
         moved = dict(zip(sorted(factors), (int(i) for i in result.getNewFactorsIndices())))
         renumbered = {lc: [moved[s] for s in slots if s in moved] for lc, slots in lc_factor_indices.items()}
-        return isam, theta_ref, isam.calculateEstimate(), renumbered
+        return isam, theta_ref, estimate, renumbered
 
     def run(self, edges) -> List[UpdateReport]:
         """Offline: submit every edge in order, update as groups complete, then flush."""
@@ -623,18 +640,8 @@ class Backend:
 
     def _estimate_is_sane(self, estimate: gtsam.Values, new_values: gtsam.Values) -> bool:
         """Every pose, and every other variable this update created (a switch...), finite and
-        within MAX_ESTIMATE (one vectorised read of the poses; the new non-pose variables by key)."""
-        try:
-            poses = (gtsam.utilities.extractPose2(estimate) if self.dim == 2
-                     else gtsam.utilities.extractPose3(estimate))
-            numbers = [poses.ravel()]
-            for key in new_values.keys():
-                if gtsam.Symbol(key).chr() != ord("x"):
-                    numbers.append(_value_numbers(estimate, key))
-            flat = np.concatenate(numbers)
-        except Exception:
-            return False
-        return bool(np.all(np.isfinite(flat))) and (flat.size == 0 or float(np.abs(flat).max()) <= MAX_ESTIMATE)
+        within MAX_ESTIMATE."""
+        return estimate_is_sane(estimate, new_values, self.dim)
 
     def _fault(self, message: str) -> None:
         log.error("solver fault: %s [solver_error]", message)
@@ -798,31 +805,3 @@ def _in_range(edge: Edge) -> bool:
     if float(np.abs(m[:-1, -1]).max()) > MAX_TRANSLATION:
         return False
     return float(np.linalg.eigvalsh(np.asarray(edge.information, dtype=float)).max()) <= MAX_INFORMATION
-
-
-def _value_numbers(values: gtsam.Values, key: int) -> np.ndarray:
-    """The numbers of one non-pose variable (a double or a vector; other types are not checked)."""
-    for read in (values.atDouble, values.atVector):
-        try:
-            return np.atleast_1d(np.asarray(read(key), dtype=float)).ravel()
-        except Exception:
-            continue
-    return np.zeros(0)
-
-
-def _text(err: BaseException) -> str:
-    """One line of an exception (GTSAM's messages run over several)."""
-    text = " ".join(str(err).split())
-    if len(text) > 160:
-        text = text[:157] + "..."
-    return f"{type(err).__name__}: {text}"
-
-
-def _largest_move(before: np.ndarray, after: np.ndarray) -> float:
-    """The largest distance a pose moved between two estimates of the same poses (rows of
-    :meth:`Backend._positions`); infinite when they do not hold the same poses."""
-    if before.shape != after.shape:
-        return math.inf
-    if not before.size:
-        return 0.0
-    return float(np.max(np.linalg.norm(after - before, axis=1)))

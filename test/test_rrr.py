@@ -14,6 +14,7 @@ from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.edges import Edge, EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
+from robust_backend import final_restart
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
 from robust_backend.robust import rrr, rrr_chain
@@ -665,3 +666,45 @@ def test_a_flush_cut_between_finish_rounds_owes_the_rest_and_the_next_flush_ends
     assert not cut.unconverged()
     assert not any(d.state is State.PENDING for d in cut.decisions.values())
     assert _outcome(cut) == _outcome(whole)
+
+
+# ---------------------------------------------------------- the restart in a second process
+def _restart_world():
+    true = [(50 + i, 10 + i) for i in range(20)]
+    return world(75, true, [(44, 2)], gtsam.Pose2(0.9, 0.45, 0.0))
+
+
+def test_the_restart_solved_in_a_second_process_ends_where_the_backend_s_own_does(monkeypatch):
+    # final_restart.py: the restart from odometry runs in a child beside the incremental passes and
+    # the Backend rebuilds at the child's last linearisation point: the same final graph to the bit
+    ds = _restart_world()
+    monkeypatch.setattr(final_restart, "MIN_FACTORS", 10 ** 9)  # here: in the Backend
+    here, _, _ = run(ds, {"rrr.cluster_window": 3})
+    monkeypatch.setattr(final_restart, "MIN_FACTORS", 0)  # here: in a child, however small
+    answers = []
+    result = final_restart.RestartAside.result
+    monkeypatch.setattr(final_restart.RestartAside, "result",
+                        lambda self, *a, **k: answers.append(1) or result(self, *a, **k))
+    aside, _, _ = run(ds, {"rrr.cluster_window": 3})
+    assert answers == [1]
+    assert here.restart_objective is not None and aside.restart_objective == here.restart_objective
+    assert aside.final_passes == here.final_passes > 1
+    assert _outcome(aside) == _outcome(here)
+
+
+def test_a_restart_process_that_dies_is_solved_in_the_backend(monkeypatch, caplog):
+    ds = _restart_world()
+    monkeypatch.setattr(final_restart, "MIN_FACTORS", 10 ** 9)
+    here, _, _ = run(ds, {"rrr.cluster_window": 3})
+    monkeypatch.setattr(final_restart, "MIN_FACTORS", 0)
+    start = final_restart.RestartAside.__init__
+
+    def start_and_die(self, *args):
+        start(self, *args)
+        self._process.kill()
+
+    monkeypatch.setattr(final_restart.RestartAside, "__init__", start_and_die)
+    with caplog.at_level(logging.WARNING, logger="robust_backend.graph"):
+        aside, _, _ = run(ds, {"rrr.cluster_window": 3})
+    assert "solved in this process instead" in caplog.text
+    assert _outcome(aside) == _outcome(here)

@@ -1,12 +1,8 @@
 """A second process for RRR's intra-cluster tests, so that a batch of them uses both cores.
 
-GTSAM's solves hold Python's GIL (two threads take twice as long as one), so the parallel part
-has to be a process. The worker holds its own :class:`~.rrr_chain.OdometryChain`, fed the same
-odometry and loop-closure edges in the same order as the mode's (they pickle exactly), so it
-reaches the same verdicts bit for bit; a batch is one message out and one back. The child is a
-plain ``python -c`` running :func:`main` on a socket handed down as a file descriptor (not
-``multiprocessing``'s spawn, which re-imports the parent's ``__main__``: the node's executable,
-pytest). EOF on that socket ends it: it exits with its parent.
+The worker (a :mod:`robust_backend.child`) holds its own :class:`~.rrr_chain.OdometryChain`, fed
+the same odometry and loop-closure edges in the same order as the mode's (they pickle exactly),
+so it reaches the same verdicts bit for bit; a batch is one message out and one back.
 
 Any trouble (the child cannot start, dies, answers with an error or not in WORKER_TIMEOUT) is a
 :class:`WorkerFailed`; the mode then runs everything in its own process (RRRMode._intra_batch).
@@ -14,13 +10,12 @@ Any trouble (the child cannot start, dies, answers with an error or not in WORKE
 from __future__ import annotations
 
 import logging
-import os
-import subprocess
 import sys
 import weakref
-from multiprocessing.connection import Connection, Pipe
+from multiprocessing.connection import Connection
 from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
+from .. import child
 from ..edges import Edge
 from .rrr_chain import IntraOutcome, OdometryChain
 
@@ -30,11 +25,8 @@ log = logging.getLogger(__name__)
 #: test takes ~1 s); then the worker is given up and its share is run in the mode's process.
 WORKER_TIMEOUT = 120.0
 
-#: The child's program: the module's ``main`` on the inherited socket.
-_CHILD = "import sys; from robust_backend.robust.rrr_worker import main; main(int(sys.argv[1]))"
 
-
-class WorkerFailed(RuntimeError):
+class WorkerFailed(child.ChildFailed):
     """The worker cannot run the batch; the caller runs it itself."""
 
 
@@ -42,23 +34,13 @@ class IntraWorker:
     """The parent's handle: feeds the worker's chain and sends it batches of intra tests."""
 
     def __init__(self, dim: int, config: Mapping[str, Any]) -> None:
-        mine, theirs = Pipe(duplex=True)
-        package_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
         try:
-            self._process = subprocess.Popen(
-                [sys.executable, "-c", _CHILD, str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        except OSError as err:
-            mine.close()
-            raise WorkerFailed(f"cannot start the intra-test worker: {err}") from err
-        finally:
-            theirs.close()
-        self._conn = mine
+            self._conn, self._process = child.spawn(__name__)
+        except child.ChildFailed as err:
+            raise WorkerFailed(str(err)) from err
         self.odometry_sent = 0  # odometry edges the worker's chain has, in the mode's order
         self.loop_closures_sent: set = set()  # loop closure indices it has
-        self._finalizer = weakref.finalize(self, _stop, self._conn, self._process)
+        self._finalizer = weakref.finalize(self, child.stop, self._conn, self._process)
         self._send(("start", dim, dict(config)))
 
     def run(self, odometry: Sequence[Edge], loop_closures: Sequence[Tuple[int, Edge]],
@@ -72,11 +54,9 @@ class IntraWorker:
     def outcomes(self, timeout: float = WORKER_TIMEOUT) -> List[IntraOutcome]:
         """The answer to the last batch, in its order."""
         try:
-            if not self._conn.poll(timeout):
-                raise WorkerFailed(f"no answer from the intra-test worker in {timeout:g} s")
-            reply = self._conn.recv()
-        except (EOFError, OSError) as err:
-            raise WorkerFailed(f"the intra-test worker is gone: {err!r}") from err
+            reply = child.receive(self._conn, timeout)
+        except child.ChildFailed as err:
+            raise WorkerFailed(f"intra-test worker: {err}") from err
         if reply[0] != "done":
             raise WorkerFailed(f"the intra-test worker failed: {reply[1]}")
         return [IntraOutcome(good, composed) for good, composed in reply[1]]
@@ -86,19 +66,9 @@ class IntraWorker:
 
     def _send(self, message: tuple) -> None:
         try:
-            self._conn.send(message)
-        except (OSError, ValueError) as err:
-            raise WorkerFailed(f"the intra-test worker is gone: {err!r}") from err
-
-
-def _stop(conn: Connection, process: subprocess.Popen) -> None:
-    """Close the socket (the worker sees EOF and exits); kill it if it does not."""
-    conn.close()
-    try:
-        process.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+            child.send(self._conn, message)
+        except child.ChildFailed as err:
+            raise WorkerFailed(f"intra-test worker: {err}") from err
 
 
 def serve(conn: Connection) -> None:
@@ -133,6 +103,6 @@ def serve(conn: Connection) -> None:
 
 
 def main(fd: int) -> None:
-    """The child's entry point (``_CHILD``): warnings to stderr, then :func:`serve` on ``fd``."""
+    """The child's entry point (robust_backend.child.spawn): warnings to stderr, then :func:`serve`."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     serve(Connection(fd))
