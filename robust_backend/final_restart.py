@@ -13,6 +13,7 @@ factors after every pass); otherwise the Backend runs the restart itself, after 
 from __future__ import annotations
 
 import logging
+import pickle
 import sys
 import time
 import weakref
@@ -43,10 +44,14 @@ class RestartAside:
         mode's constant objective terms; ``relinearize``: (threshold, skip) of the iSAM2;
         ``passes``: (final_relinearizations, final_tolerance, final_error_tolerance).
         Raises :class:`child.ChildFailed` (or a pickling error) when it cannot be sent."""
-        message = ("solve", graph, start, dim, offset, relinearize, passes)
+        payload = pickle.dumps((graph, start, dim, offset, relinearize, passes))  # before a process is started
         self._conn, self._process = child.spawn(__name__)
         self._finalizer = weakref.finalize(self, child.stop, self._conn, self._process, True)
-        child.send(self._conn, message)
+        try:
+            self._conn.send_bytes(payload)
+        except (OSError, ValueError) as err:
+            self.close()
+            raise child.ChildFailed(f"the restart's process is gone: {err!r}") from err
 
     def result(self, interrupted: Optional[Callable[[], bool]] = None,
                timeout: float = 3600.0) -> Optional[Tuple[gtsam.Values, int, List[str]]]:
@@ -104,12 +109,12 @@ def main(fd: int) -> None:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     conn = Connection(fd)
     try:
-        message = conn.recv()
+        problem = pickle.loads(conn.recv_bytes())
     except (EOFError, OSError):
         return
     started = time.perf_counter()
     try:
-        point, done, faults = solve(*message[1:])
+        point, done, faults = solve(*problem)
     except Exception as err:
         conn.send(("fault", error_text(err)))
         return

@@ -19,8 +19,8 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import gtsam
 import numpy as np
 
-from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
 from . import child, final_restart
+from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
 from .final_restart import RestartAside
 from .passes import (MAX_ESTIMATE, SolverFault, converge, error_text as _text, estimate_is_sane, fresh_isam,
                      new_isam, pose_positions)
@@ -52,7 +52,6 @@ REJECT_REASONS = (
 # closure of information 1e16; the datasets' largest relative translation is 22 m, Bovisa).
 MAX_TRANSLATION = 1e3  # m, of a relative pose
 MAX_INFORMATION = 1e12  # largest eigenvalue of an edge's information
-# An update whose estimate is not finite or leaves this box (m) is a solver fault: rolled back.
 MAX_KEYFRAME_ID = 2 ** 56 - 1  # a GTSAM symbol's index has 56 bits
 
 

@@ -9,11 +9,13 @@ from typing import Callable, Optional, Tuple
 import gtsam
 import numpy as np
 
-MAX_ESTIMATE = 1e9  # m (or any variable's value): beyond it an estimate is a solver fault
+# An update whose estimate is not finite or leaves this box (m, or any variable's value) is a
+# solver fault: rolled back.
+MAX_ESTIMATE = 1e9
 
 
 class SolverFault(RuntimeError):
-    """The solver produced an unusable result (indeterminate system, non-finite estimate)."""
+    """An iSAM2 update that failed or produced an unusable estimate (rolled back, solver_error)."""
 
 
 def new_isam(relinearize_threshold: float, relinearize_skip: int) -> gtsam.ISAM2:

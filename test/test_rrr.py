@@ -585,6 +585,14 @@ def test_the_batch_reference_decides_as_the_mode_on_the_small_world(offset, reje
 
 
 # ------------------------------------------------------------------ the intra-test worker
+def _then_kill(method):
+    """``method``, then the child process of the object it ran on is killed (a child that dies)."""
+    def wrapped(self, *args):
+        method(self, *args)
+        self._process.kill()
+    return wrapped
+
+
 def _outcome(backend: Backend):
     """Every decision and every keyframe's pose, exactly."""
     decisions = {i: (d.state, d.weight) for i, d in backend.decisions.items()}
@@ -611,13 +619,7 @@ def test_the_intra_worker_reaches_the_verdicts_of_the_mode_s_own_process(monkeyp
 
 def test_a_worker_that_dies_is_given_up_and_its_tests_run_in_the_mode(monkeypatch, caplog):
     monkeypatch.setattr(rrr, "WORKER_MIN_SPAN", 0)
-    send = rrr.IntraWorker.run
-
-    def send_and_die(self, *args):
-        send(self, *args)
-        self._process.kill()
-
-    monkeypatch.setattr(rrr.IntraWorker, "run", send_and_die)
+    monkeypatch.setattr(rrr.IntraWorker, "run", _then_kill(rrr.IntraWorker.run))
     ds = world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))
     alone, _, _ = run(ds, {"rrr.odometry_rate": 0, "rrr.intra_worker": False})
     with caplog.at_level(logging.WARNING, logger="robust_backend.robust.rrr"):
@@ -697,13 +699,7 @@ def test_a_restart_process_that_dies_is_solved_in_the_backend(monkeypatch, caplo
     monkeypatch.setattr(final_restart, "MIN_FACTORS", 10 ** 9)
     here, _, _ = run(ds, {"rrr.cluster_window": 3})
     monkeypatch.setattr(final_restart, "MIN_FACTORS", 0)
-    start = final_restart.RestartAside.__init__
-
-    def start_and_die(self, *args):
-        start(self, *args)
-        self._process.kill()
-
-    monkeypatch.setattr(final_restart.RestartAside, "__init__", start_and_die)
+    monkeypatch.setattr(final_restart.RestartAside, "__init__", _then_kill(final_restart.RestartAside.__init__))
     with caplog.at_level(logging.WARNING, logger="robust_backend.graph"):
         aside, _, _ = run(ds, {"rrr.cluster_window": 3})
     assert "solved in this process instead" in caplog.text
