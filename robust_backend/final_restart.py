@@ -71,7 +71,7 @@ class RestartAside:
         if reply[0] == "fault":
             raise SolverFault(reply[1])
         if reply[0] != "done":
-            raise child.ChildFailed(f"the restart's process answered {reply!r:.200}")
+            raise child.ChildFailed(f"the restart's process failed: {reply[1]}")
         return reply[1], reply[2], reply[3]
 
     def close(self) -> None:
@@ -115,8 +115,11 @@ def main(fd: int) -> None:
     started = time.perf_counter()
     try:
         point, done, faults = solve(*problem)
-    except Exception as err:
+    except RuntimeError as err:  # GTSAM's (indeterminate system...) and SolverFault: the Backend's would fail too
         conn.send(("fault", error_text(err)))
+        return
+    except Exception as err:  # anything else is this process's trouble (e.g. another version of the code)
+        conn.send(("error", error_text(err)))
         return
     log.debug("final restart: %d passes in %.1f s", done, time.perf_counter() - started)
     conn.send(("done", point, done, faults))
