@@ -7,8 +7,10 @@ set first, so the same draw as ``evaluate`` for the part kept), the runs interle
 off, on, ...) so that a change in machine load hits both alike; each side's fastest time counts.
 Prints one JSON object:
 
-    {"dataset": .., "keyframes": .., "params": {..}, "off": {"time_s": .., "rmse_m": ..},
+    {"dataset": .., "keyframes": .., "params": {..}, "off": {"time_s": .., "intra_s": .., "rmse_m": ..},
      "on": {..}, "ratio_on_to_off": .., "same_decisions": true}
+
+``intra_s`` is the wall time of the intra-test batches (the part the worker shares).
 
     python benchmarks/rrr_worker_speed.py [--dataset city10000] [--keyframes 4000] [--outliers 1000]
         [--repeat 2] [--param rrr.joint_drop=incompatible --param rrr.joint_every=10]
@@ -19,12 +21,28 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input
 from robust_backend.graph import BackendSettings
+from robust_backend.robust import rrr
+
+
+def time_intra_batches(seconds: dict) -> None:
+    """Count the wall time of RRR's intra-test batches (RRRMode._intra_batch) into ``seconds``."""
+    batch = rrr.RRRMode._intra_batch
+
+    def timed(self, clusters):
+        start = time.perf_counter()
+        try:
+            return batch(self, clusters)
+        finally:
+            seconds["intra_s"] += time.perf_counter() - start
+
+    rrr.RRRMode._intra_batch = timed
 
 
 def first_keyframes(dataset, keyframes: int):
@@ -59,20 +77,25 @@ def main(argv=None) -> int:
     dataset = first_keyframes(dataset, args.keyframes)
     trial = dataset_input(dataset, len(dataset.false_loop_closures), args.policy, args.seed, 0)
     settings = BackendSettings(dim=dataset.dim)
-    best, decisions = {}, {}
+    best, decisions, intra = {}, {}, {}
+    seconds = {"intra_s": 0.0}
+    time_intra_batches(seconds)
     for _ in range(args.repeat):
         for side, worker in (("off", False), ("on", True)):
+            seconds["intra_s"] = 0.0
             out = run_stream(trial.stream, "rrr", settings, {**params, "rrr.intra_worker": worker},
                              trial.ground_truth, align=trial.align)
             r = out.result
-            print(f"worker {side}: {r.time_s:.1f} s, RMSE {r.rmse_m:.3f} m", file=sys.stderr, flush=True)
+            print(f"worker {side}: {r.time_s:.1f} s ({seconds['intra_s']:.1f} s in intra tests), "
+                  f"RMSE {r.rmse_m:.3f} m", file=sys.stderr, flush=True)
             decisions.setdefault(side, {i: d.state for i, d in out.backend.decisions.items()})
             if side not in best or r.time_s < best[side].time_s:
-                best[side] = r
+                best[side], intra[side] = r, seconds["intra_s"]
     print(json.dumps({
         "dataset": args.dataset, "keyframes": args.keyframes, "outliers": len(dataset.false_loop_closures),
         "policy": args.policy, "seed": args.seed, "repeat": args.repeat, "params": params,
-        **{side: {"time_s": round(r.time_s, 2), "rmse_m": round(r.rmse_m, 4), "accepted": r.accepted,
+        **{side: {"time_s": round(r.time_s, 2), "intra_s": round(intra[side], 2), "rmse_m": round(r.rmse_m, 4),
+                  "accepted": r.accepted,
                   "false_accepted": r.false_accepted, "max_update_s": round(r.max_update_s, 3)}
            for side, r in best.items()},
         "ratio_on_to_off": round(best["on"].time_s / best["off"].time_s, 3),
