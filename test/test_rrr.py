@@ -614,7 +614,7 @@ def test_the_intra_worker_reaches_the_verdicts_of_the_mode_s_own_process(monkeyp
     assert split.mode.stats["intra_in_worker"] > 0
     assert split.mode.stats["intra_tests"] == alone.mode.stats["intra_tests"]
     assert _outcome(split) == _outcome(alone)
-    split.mode._worker.close()
+    assert split.mode._worker is None  # ended with the stream
 
 
 def test_a_worker_that_dies_is_given_up_and_its_tests_run_in_the_mode(monkeypatch, caplog):
@@ -704,3 +704,26 @@ def test_a_restart_process_that_dies_is_solved_in_the_backend(monkeypatch, caplo
         aside, _, _ = run(ds, {"rrr.cluster_window": 3})
     assert "solved in this process instead" in caplog.text
     assert _outcome(aside) == _outcome(here)
+
+
+def test_a_worker_ended_at_a_flush_is_started_again_and_fed_the_whole_chain(monkeypatch):
+    # live: an idle flush ends the worker (Backend.flush -> RRRMode.finish); the next batch starts a
+    # new one, which gets every odometry edge so far: the same verdicts as without a worker
+    monkeypatch.setattr(rrr, "WORKER_MIN_SPAN", 0)
+    edges = robot_stream(world(110, A + B, F, gtsam.Pose2(1.2, 0.6, 0.06))).edges
+    backends, started = {}, []
+    spawn = rrr.IntraWorker.__init__
+    monkeypatch.setattr(rrr.IntraWorker, "__init__", lambda self, *a: started.append(1) or spawn(self, *a))
+    for worker in (False, True):
+        backend = Backend(make_mode("rrr", 2, {"rrr.odometry_rate": 0, "rrr.intra_worker": worker}),
+                          BackendSettings(dim=2, update_every=4))
+        for n, edge in enumerate(edges):
+            backend.submit(edge)
+            while backend.step() is not None:
+                pass
+            if n == len(edges) // 2:
+                backend.flush()  # an idle pause mid-stream
+        backend.flush()
+        backends[worker] = backend
+    assert len(started) >= 2 and backends[True].mode.stats["intra_in_worker"] > 0
+    assert _outcome(backends[True]) == _outcome(backends[False])

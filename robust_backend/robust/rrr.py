@@ -326,6 +326,7 @@ class RRRMode(RobustMode):
         self._close(math.inf)
         if self._round is None:
             if not (self._closed or self._candidates or self._retest_due()):
+                self._stop_worker()  # nothing left; a later batch starts a new one (and feeds it the chain)
                 return Selection()
             self._round = FinishRound(gtsam.Values(view.estimate))
         selection = self._finish_slice()
@@ -513,10 +514,14 @@ class RRRMode(RobustMode):
 
     def _give_up_worker(self, err: Exception) -> None:
         log.warning("rrr: %s; the intra tests run in this process from now on", err)
+        self._stop_worker()
+        self._use_worker = False
+
+    def _stop_worker(self) -> None:
+        """End the worker process (at the end of a stream it would only hold memory)."""
         if self._worker is not None:
             self._worker.close()
         self._worker = None
-        self._use_worker = False
 
     def _intra_decided(self, cluster: Cluster, outcome: IntraOutcome) -> None:
         """Apply an intra verdict: reject the whole cluster, or keep its good links as a candidate."""
