@@ -14,7 +14,10 @@ import sys
 from multiprocessing.connection import Connection, Pipe
 from typing import Tuple
 
-_PROGRAM = "import sys, importlib; importlib.import_module(sys.argv[1]).main(int(sys.argv[2]))"
+# Ctrl-C in a terminal reaches the whole process group: the child ignores it and ends at EOF, when
+# its parent has gone (no second traceback)
+_PROGRAM = ("import signal, sys, importlib; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "importlib.import_module(sys.argv[1]).main(int(sys.argv[2]))")
 
 
 class ChildFailed(RuntimeError):
