@@ -359,13 +359,12 @@ class Backend:
         """The restart from odometry started in a second process, to run beside the incremental
         estimate's own passes (final_restart.py: the same result to the bit); None when it stays
         here (a small graph, a mode that refreshes its factors, factors that do not pickle)."""
-        current = self.isam.getFactorsUnsafe()
-        if current.size() < final_restart.MIN_FACTORS or type(self.mode).refresh is not RobustMode.refresh:
+        factors = self._factors_by_slot()
+        if len(factors) < final_restart.MIN_FACTORS or type(self.mode).refresh is not RobustMode.refresh:
             return None
         graph = gtsam.NonlinearFactorGraph()
-        for slot in range(current.size()):
-            if current.exists(slot):
-                graph.add(current.at(slot))
+        for slot in sorted(factors):  # the order _rebuild adds them in
+            graph.add(factors[slot])
         s = self.settings
         try:
             return RestartAside(graph, self._odometry_guess(), self.dim, self.mode.objective_offset(self._in_graph),
@@ -396,8 +395,7 @@ class Backend:
             except child.ChildFailed as err:
                 log.warning("final restart from odometry: %s; solved in this process instead", err)
         try:
-            current = self.isam.getFactorsUnsafe()
-            factors = {slot: current.at(slot) for slot in range(current.size()) if current.exists(slot)}
+            factors = self._factors_by_slot()
             # the second process's answer: its last linearisation point, where the same rebuild gives its state
             start = answer[0] if answer is not None else self._odometry_guess()
             rebuilt = self._rebuild(factors, start, self._lc_factor_indices)
@@ -459,16 +457,20 @@ class Backend:
         """Every pose's position, one row per pose: what the convergence test of the final passes watches."""
         return pose_positions(self._estimate, self.dim)
 
+    def _factors_by_slot(self) -> Dict[int, Any]:
+        """iSAM2's factors by slot (removed slots left out): what a rebuild starts from."""
+        current = self.isam.getFactorsUnsafe()
+        return {slot: current.at(slot) for slot in range(current.size()) if current.exists(slot)}
+
     def _relinearize_all(self) -> bool:
         """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
         (factor slots renumbered), kept only when it succeeds with a sane estimate; then the mode's
         refresh (MM's components at the new estimate)."""
         try:
-            current = self.isam.getFactorsUnsafe()
-            slots = [slot for slot in range(current.size()) if current.exists(slot)]
-            if not slots:
+            factors = self._factors_by_slot()
+            if not factors:
                 return False
-            rebuilt = self._rebuild({slot: current.at(slot) for slot in slots}, self._estimate, self._lc_factor_indices)
+            rebuilt = self._rebuild(factors, self._estimate, self._lc_factor_indices)
             if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
         except Exception as err:  # keep the incremental solution

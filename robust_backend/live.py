@@ -218,7 +218,7 @@ class LiveGraph:
         return None
 
     def _flush_wanted(self) -> bool:
-        """Edges queued, or final passes an arriving edge cut short (Backend.flush)."""
+        """Edges queued, or a flush an arriving edge cut short (finish rounds or final passes: Backend.flush)."""
         return bool(self.backend.pending()) or self.backend.unconverged()
 
     def next_deadline(self, now: float) -> Optional[float]:
@@ -235,7 +235,7 @@ class LiveGraph:
 
     def fold(self, now: float, interrupted: Optional[Callable[[], bool]] = None) -> FoldResult:
         """Do at most one thing: expire held edges, fold one group, or flush everything queued
-        (``interrupted``: new edges are waiting; it cuts the flush's final passes, Backend.flush)."""
+        (``interrupted``: new edges are waiting; it cuts the flush short, Backend.flush)."""
         action = self.due(now)
         result = FoldResult(action)
         if action is None:
