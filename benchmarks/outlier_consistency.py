@@ -25,7 +25,7 @@ from robust_backend.datasets.outliers import inject
 from robust_backend.edges import tangent_dim
 from robust_backend.evaluation.consistency import outlier_chi2
 from robust_backend.robust.mm import DEFAULTS as MM_DEFAULTS, inlier_chi2_bound
-from robust_backend.robust.rrr import chi2_quantile
+from robust_backend.robust.chi2 import chi2_quantile
 
 
 def main(argv=None) -> int:

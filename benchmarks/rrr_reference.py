@@ -52,6 +52,7 @@ from robust_backend.evaluation.metrics import ate_statistics, precision_recall, 
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.evaluation.sweep import PAPER_PARAMS
 from robust_backend.robust import rrr
+from robust_backend.robust.chi2 import chi2_quantile
 from robust_backend.robust.base import between_factor, gaussian_noise, pose_key, prior_factor
 
 Pair = Tuple[int, int]
@@ -120,7 +121,7 @@ class ReferenceRRR:
         return between_factor(e, gaussian_noise(e.information), pose_key(e.source), pose_key(e.target))
 
     def bound(self, edges: int) -> float:
-        return rrr.chi2_quantile(0.95, self.dof * edges)
+        return chi2_quantile(0.95, self.dof * edges)
 
     def _graph(self, active: Set[Pair]) -> gtsam.NonlinearFactorGraph:
         """All odometry (and the anchor) + the ``active`` loop closures."""

@@ -182,10 +182,10 @@ def _range_text(spec: ParamSpec) -> str:
 
 def yaml_text(specs: Sequence[ParamSpec], node_name: str = NODE_NAME) -> str:
     """The params file: nested by the dots of the names, a comment per parameter."""
-    lines = [f"# backend_node parameters, with their defaults (generated from robust_backend/parameters.py).",
-             f"#   backend_node --ros-args --params-file config/backend.yaml [-p mode:=sc]",
+    lines = ["# backend_node parameters, with their defaults (generated from robust_backend/parameters.py).",
+             "#   backend_node --ros-args --params-file config/backend.yaml [-p mode:=sc]",
              f"# Applies to a node named {node_name} in any namespace; for a renamed node use '/**:'.",
-             f"# [ro] = read-only: set it at startup (file or -p), a change needs a restart.",
+             "# [ro] = read-only: set it at startup (file or -p), a change needs a restart.",
              f"/**/{node_name}:", "  ros__parameters:"]
     groups: Dict[str, List[ParamSpec]] = {}
     for spec in specs:

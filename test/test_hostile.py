@@ -12,7 +12,7 @@ import math
 import os
 import time
 from collections import Counter
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Sequence
 
 import gtsam
 import numpy as np
@@ -248,7 +248,7 @@ def test_hostile_edges_through_the_live_intake(session, seed):
 
 # ------------------------------------------------------------------ adapters
 def _rclpy_types():
-    rclpy_msgs = pytest.importorskip("nav_msgs.msg")
+    pytest.importorskip("nav_msgs.msg")
     from msg_adapters.types import rclpy_types
 
     return rclpy_types()

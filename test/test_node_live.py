@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import signal
 import time
 from pathlib import Path
@@ -22,7 +21,6 @@ if H.executable("backend_node") is None:
 from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.datasets import synthetic  # noqa: E402
 from robust_backend.datasets.stream import robot_stream  # noqa: E402
-from robust_backend.edges import EdgeKind  # noqa: E402
 from robust_backend.evaluation.metrics import position_rmse  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.evaluation.sources import as_received  # noqa: E402

@@ -17,7 +17,7 @@ from robust_backend.evaluation.metrics import position_rmse
 from robust_backend import final_restart
 from robust_backend.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
-from robust_backend.robust import rrr, rrr_chain
+from robust_backend.robust import chi2, rrr, rrr_chain
 from robust_backend.robust.base import LoopClosure
 
 SIDE = 10  # poses per side of a square lap
@@ -79,25 +79,25 @@ F = [(70 + i, 12 + i) for i in range(5)]  # a consistent group 1.2 m off the tru
     (0.95, 10, 18.307038), (0.95, 100, 124.342113), (0.99, 5, 15.086272), (0.5, 1, 0.454936),
 ])
 def test_chi2_quantile_matches_the_tables(p, dof, expected):
-    assert rrr.chi2_quantile(p, dof) == pytest.approx(expected, abs=2e-6)
+    assert chi2.chi2_quantile(p, dof) == pytest.approx(expected, abs=2e-6)
 
 
 @pytest.mark.parametrize("p", [0.5, 0.9, 0.95, 0.999])
 def test_chi2_quantile_two_dof_closed_form(p):
-    assert rrr.chi2_quantile(p, 2) == pytest.approx(-2.0 * math.log(1.0 - p), rel=1e-9)
+    assert chi2.chi2_quantile(p, 2) == pytest.approx(-2.0 * math.log(1.0 - p), rel=1e-9)
 
 
 @pytest.mark.parametrize("dof", [999, 1001, 5000, 40000])
 def test_chi2_quantile_large_dof_inverts_the_exact_cdf(dof):
     # above WILSON_HILFERTY_DOF the approximation is used; the exact CDF must still give back p
-    assert rrr.chi2_cdf(rrr.chi2_quantile(0.95, dof), dof) == pytest.approx(0.95, abs=1e-4)
-    assert rrr.chi2_quantile(0.95, dof) > dof
+    assert chi2.chi2_cdf(chi2.chi2_quantile(0.95, dof), dof) == pytest.approx(0.95, abs=1e-4)
+    assert chi2.chi2_quantile(0.95, dof) > dof
 
 
 def test_chi2_quantile_refuses_nonsense():
     for p, dof in [(0.0, 3), (1.0, 3), (0.95, 0)]:
         with pytest.raises(ValueError):
-            rrr.chi2_quantile(p, dof)
+            chi2.chi2_quantile(p, dof)
 
 
 # ------------------------------------------------------------------------------ the window

@@ -202,8 +202,6 @@ def test_rollback_keeps_removals_working():
     assert b.rejected["solver_error"] == 1
     before = b.isam.getFactorsUnsafe().nrFactors()
     target = next(i for i in sorted(b.loop_closures) if b.in_graph(i))
-    from robust_backend.robust.base import Selection
-
     b._apply(gtsam.NonlinearFactorGraph(), gtsam.Values(), Selection(remove=[target]), [])
     assert b.isam.getFactorsUnsafe().nrFactors() == before - 1
     assert not b.in_graph(target) and np.all(np.isfinite(positions(b)))

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..datasets.base import Dataset
 from ..edges import tangent_dim
-from ..robust.rrr import chi2_quantile
+from ..robust.chi2 import chi2_quantile
 
 QUANTILE = 0.95
 

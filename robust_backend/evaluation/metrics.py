@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, Iterable, Mapping, Optional, Sequence, Set
+from typing import Dict, Mapping, Optional, Set
 
 import gtsam
 import numpy as np

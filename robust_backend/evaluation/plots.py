@@ -4,7 +4,7 @@ matplotlib is imported lazily with the Agg backend, so the core never needs a di
 """
 from __future__ import annotations
 
-from typing import Dict, Mapping, Optional, Sequence, Tuple
+from typing import Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 

@@ -70,9 +70,8 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
 
-from ..edges import Edge, tangent_dim
+from ..edges import Edge
 from . import params as P
-from .chi2 import chi2_cdf, chi2_quantile  # noqa: F401  (chi2_cdf re-exported for the tests)
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
 from .rrr_chain import IntraOutcome, OdometryChain
 from .rrr_worker import IntraWorker, WorkerFailed
@@ -266,8 +265,6 @@ class RRRMode(RobustMode):
         if window < 0:
             window = cluster_window(cfg["rrr.odometry_rate"], cfg["rrr.place_recognition_rate"])
         self.window: int = window
-        self.quantile: float = cfg["rrr.chi2_quantile"]
-        self.dof = tangent_dim(dim)
         # the odometry by keyframe ordinal and the loop closures' factors: what every test solves over
         self.chain = OdometryChain(dim, cfg)
         self.link_bound = self.chain.link_bound
@@ -678,7 +675,7 @@ class RRRMode(RobustMode):
         n_links = sum(links.values())
         all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
         ok = (sum(errors.values()) < self._set_bound(n_links)
-              and total < chi2_quantile(self.quantile, self.dof * (self.chain.odometry_count() + all_links) - 1))
+              and total < self.chain.edges_bound(self.chain.odometry_count() + all_links))
         test = self.config["rrr.joint_test"]
         if ok and test == "rrr":
             ok = all(best_link[c] < self.link_bound for c in candidates)
@@ -689,8 +686,8 @@ class RRRMode(RobustMode):
         return JointResult(errors, links, best_link, piece_of, total, ok)
 
     def _set_bound(self, links: int) -> float:
-        """RRR's bound for the summed chi2 of ``links`` loop closures: dof = d * links - 1."""
-        return chi2_quantile(self.quantile, max(1, self.dof * links - 1))
+        """RRR's bound for the summed chi2 of ``links`` loop closures (OdometryChain.edges_bound)."""
+        return self.chain.edges_bound(links)
 
     # -------------------------------------------------------------------------- decisions
     def _accept(self, cluster: Cluster) -> None:

@@ -127,13 +127,17 @@ class OdometryChain:
             good = self.intra_verdict(members, result, error)
         return IntraOutcome(good or None, int(composed))
 
+    def edges_bound(self, edges: int) -> float:
+        """RRR's bound for the summed chi2 of ``edges`` edges (loop closures, or a whole solved
+        graph): ``d * edges - 1`` degrees of freedom."""
+        return chi2_quantile(self.quantile, max(1, self.dof * edges - 1))
+
     def intra_verdict(self, members: Sequence[int], result: Optional[gtsam.Values], error: float) -> Optional[List[int]]:
         """The intra test's decision on a cluster's solve: None when the whole cluster fails (no
         solution, or its total chi2 over the bound), else its links within the per-link bound."""
         if result is None:
             return None
-        edges = self.odometry_count() + len(members)  # RRR: every odometry edge + the cluster
-        if 2.0 * error > chi2_quantile(self.quantile, self.dof * edges - 1):
+        if 2.0 * error > self.edges_bound(self.odometry_count() + len(members)):  # RRR: every odometry edge + the cluster
             return None
         return [i for i in members if 2.0 * self.lc_factor[i].error(result) < self.link_bound]
 
