@@ -5,10 +5,11 @@ The whole graph (odometry as known inliers, every loop closure) solved once by
 ``gtsam.GncLMOptimizer`` from the odometry guess, with Geman-McClure (``gm``) or truncated least
 squares (``tls``). A loop closure counts as kept when its final GNC weight is over 0.5. Scored as
 `evaluate` scores the synthetic sets (position RMSE in the graph's frame, first pose at the
-origin); the outliers are `evaluate`'s (``sources.with_outliers``, same seed, same draw). GNC is
-sensitive to the anchor: with the back-end's prior sigma 1e-4 (``--anchor-sigma``) it stops at its
-first step on RingCity + 1000 random with every weight near 1 (102 m); the default here is 1e-6.
-Prints one JSON object:
+origin); the outliers are `evaluate`'s (``sources.with_outliers``, same seed, same draw).
+GTSAM's default relative cost tolerance (1e-5) can stop GNC at its first step: at the first, huge
+mu every Geman-McClure weight is near 1, so the cost barely moves (RingCity + 1000 random: cost
+318099 -> 318096, every outlier kept, 102 m). ``--cost-tol`` (default 1e-12) leaves the stop to
+mu's schedule (42 steps there). Prints one JSON object:
 
     {"trials": [{"dataset", "policy", "outliers", "seed", "loss", "rmse_m", "true_kept",
                  "true_total", "false_kept", "true_weight_min", "false_weight_max", "time_s"}]}
@@ -60,12 +61,14 @@ def graph_of(dataset: Dataset, anchor_sigma: float) -> Tuple[gtsam.NonlinearFact
     return graph, values, known, loops
 
 
-def trial(name: str, policy: str, outliers: int, seed: int, loss: str, anchor_sigma: float = 1e-6) -> Dict:
+def trial(name: str, policy: str, outliers: int, seed: int, loss: str, anchor_sigma: float = 1e-4,
+          cost_tol: float = 1e-12) -> Dict:
     dataset = with_outliers(load(name), outliers, policy, group_size=10, perfect=False, seed=seed)
     graph, values, known, loops = graph_of(dataset, anchor_sigma)
     params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
     params.setLossType(LOSSES[loss])
     params.setKnownInliers(known)
+    params.setRelativeCostTol(cost_tol)
     start = time.perf_counter()
     optimizer = gtsam.GncLMOptimizer(graph, values, params)
     result = optimizer.optimize()
@@ -81,7 +84,7 @@ def trial(name: str, policy: str, outliers: int, seed: int, loss: str, anchor_si
             "false_kept": int(sum(w > 0.5 for w in false_w)),
             "true_weight_min": round(float(min(true_w)), 4) if true_w else None,
             "false_weight_max": round(float(max(false_w)), 4) if false_w else None,
-            "anchor_sigma": anchor_sigma, "time_s": round(seconds, 1)}
+            "anchor_sigma": anchor_sigma, "cost_tol": cost_tol, "time_s": round(seconds, 1)}
 
 
 def main(argv=None) -> int:
@@ -91,13 +94,13 @@ def main(argv=None) -> int:
     p.add_argument("--outliers", type=int, default=1000)
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--loss", choices=sorted(LOSSES), default="gm")
-    p.add_argument("--anchor-sigma", type=float, default=1e-6,
-                   help="the first pose's prior sigma (1e-4, the back-end's, makes GNC stop early on RingCity)")
+    p.add_argument("--anchor-sigma", type=float, default=1e-4, help="the first pose's prior sigma (the back-end's)")
+    p.add_argument("--cost-tol", type=float, default=1e-12, help="GNC's relative cost tolerance (GTSAM's: 1e-5)")
     args = p.parse_args(argv)
     trials = []
     for name in args.datasets:
         for seed in args.seeds:
-            t = trial(name, args.policy, args.outliers, seed, args.loss, args.anchor_sigma)
+            t = trial(name, args.policy, args.outliers, seed, args.loss, args.anchor_sigma, args.cost_tol)
             trials.append(t)
             print(f"[{len(trials)}] {name}/{args.policy}/seed {seed}: {t['rmse_m']} m, true kept {t['true_kept']}"
                   f"/{t['true_total']}, false kept {t['false_kept']}, {t['time_s']} s", file=sys.stderr, flush=True)
