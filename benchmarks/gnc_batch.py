@@ -12,10 +12,11 @@ mu every Geman-McClure weight is near 1, so the cost barely moves (RingCity + 10
 mu's schedule (42 steps there). Prints one JSON object:
 
     {"trials": [{"dataset", "policy", "outliers", "seed", "loss", "rmse_m", "true_kept",
-                 "true_total", "false_kept", "true_weight_min", "false_weight_max", "time_s"}]}
+                 "true_total", "false_kept", "true_weight_min", "false_weight_max", "anchor_sigma",
+                 "cost_tol", "time_s"}]}
 
     python benchmarks/gnc_batch.py [--datasets ring ringcity] [--policy random] [--outliers 1000]
-                                   [--seeds 1] [--loss gm]
+                                   [--seeds 1] [--loss gm] [--anchor-sigma 1e-4] [--cost-tol 1e-12]
 """
 from __future__ import annotations
 
@@ -42,8 +43,7 @@ def graph_of(dataset: Dataset, anchor_sigma: float) -> Tuple[gtsam.NonlinearFact
     """The batch problem: the graph, the odometry guess, the known inliers' slots (anchor and
     odometry) and each loop closure's (slot, is_false)."""
     false = set(dataset.false_loop_closures)
-    odometry = [e for e in dataset.edges if e.kind is EdgeKind.ODOMETRY]
-    guess = chain_odometry(odometry)  # from the lowest id, at the origin
+    guess = chain_odometry(dataset.odometry)  # from odometry at the origin, as the back-end (not the file's vertices)
     first = min(guess)
     graph = gtsam.NonlinearFactorGraph()
     graph.add(prior_factor(pose_key(first), guess[first], gtsam.noiseModel.Isotropic.Sigma(

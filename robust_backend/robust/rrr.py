@@ -619,7 +619,7 @@ class RRRMode(RobustMode):
         As in RRR the worst candidate goes, except that an accepted cluster is revoked when it is
         the worst of all, breaks its own bound, and the candidates in its piece of the graph hold
         more links than it does: more evidence against it than for it."""
-        index = {cid: result.errors[cid] / self._set_bound(result.links[cid]) for cid in result.errors}
+        index = {cid: result.errors[cid] / self.chain.edges_bound(result.links[cid]) for cid in result.errors}
         # RRR's candidates are the clusters with a link within the per-link bound: one without any
         # (``incompatible``, from _incompatible) is the first to go
         if incompatible:
@@ -674,20 +674,16 @@ class RRRMode(RobustMode):
         total = 2.0 * error
         n_links = sum(links.values())
         all_links = n_links + sum(len(self.clusters[c].good) for c in self._accepted if c not in links)
-        ok = (sum(errors.values()) < self._set_bound(n_links)
+        ok = (sum(errors.values()) < self.chain.edges_bound(n_links)
               and total < self.chain.edges_bound(self.chain.odometry_count() + all_links))
         test = self.config["rrr.joint_test"]
         if ok and test == "rrr":
             ok = all(best_link[c] < self.link_bound for c in candidates)
         elif ok and test == "candidates":
-            ok = all(errors[c] < self._set_bound(links[c]) for c in candidates)
+            ok = all(errors[c] < self.chain.edges_bound(links[c]) for c in candidates)
         elif ok and test == "each":
-            ok = all(errors[c] < self._set_bound(links[c]) for c in involved)
+            ok = all(errors[c] < self.chain.edges_bound(links[c]) for c in involved)
         return JointResult(errors, links, best_link, piece_of, total, ok)
-
-    def _set_bound(self, links: int) -> float:
-        """RRR's bound for the summed chi2 of ``links`` loop closures (OdometryChain.edges_bound)."""
-        return self.chain.edges_bound(links)
 
     # -------------------------------------------------------------------------- decisions
     def _accept(self, cluster: Cluster) -> None:
