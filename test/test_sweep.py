@@ -29,9 +29,9 @@ TINY_ARGS = ["--protocol", "quick", "--datasets", "synthetic_grid,synthetic_ring
              "--outliers-counts", "0,20", "--policies", "random,group", "--seeds", "1"]
 
 
-def tiny_specs():
+def tiny_specs(data_dir=None, warn=None):
     return sweep.expand(sweep.QUICK, modes=["gauss", "dcs"], datasets=["synthetic_grid", "synthetic_ring"],
-                        policies=["random", "group"], outliers=[0, 20], seeds=[1])
+                        policies=["random", "group"], outliers=[0, 20], seeds=[1], data_dir=data_dir, warn=warn)
 
 
 def deterministic_lines(path: Path):
@@ -60,6 +60,16 @@ def test_tiny_sweep_keys():
     assert len(zero) == 4 and all(k.policy == "" and k.seed == 0 for k in zero)
     assert {k.group_size for k in keys if k.policy == "group"} == {10}
     assert {k.group_size for k in keys if k.policy == "random"} == {0}
+
+
+def test_explicit_datasets_expand_alike_with_and_without_benchmark_data(tmp_path):
+    """Naming the synthetic worlds gives the same 12 trials on a machine without the benchmark
+    sets: the protocol's stand-ins (Ring -> synthetic_ring, a set run as it is) do not take away
+    their outlier axes, and nothing is said about absent sets."""
+    messages = []
+    without = tiny_specs(data_dir=str(tmp_path), warn=messages.append)
+    assert [s.key.id for s in without] == [s.key.id for s in tiny_specs()]
+    assert messages == []
 
 
 def test_paper_protocol_counts():
@@ -299,7 +309,7 @@ def test_consistent_outliers_are_the_ones_that_agree_with_the_ground_truth():
 def test_paper_numbers_match_the_papers_text():
     text = (REPO.parent / "shared" / "reference" / "000_eee95ad143523da0.txt")
     if not text.is_file():
-        pytest.skip("the paper's text is not beside the checkout")
+        pytest.skip(f"needs the paper's text (looked for {text})")
     body = text.read_text()
     for group, modes in paper_numbers.TABLE_III.items():
         for mode, cell in modes.items():

@@ -232,7 +232,10 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
     """Every trial of ``protocol`` after the selection flags, each key once, in a stable order.
 
     ``stand_ins``: benchmark sets absent from the data directory are replaced by the synthetic
-    worlds of :data:`SYNTHETIC_STAND_INS` (or left out), with a message to ``warn``.
+    worlds of :data:`SYNTHETIC_STAND_INS` (or left out), with a message to ``warn``. Only the
+    protocol's own list is: with ``datasets`` given, the trials are the same whatever the data
+    directory holds (a stand-in put into a part of real sets would otherwise lose the outlier
+    axes that an explicitly named synthetic world gets as "a name outside the protocol").
 
     ``policies`` / ``outliers`` / ``seeds`` replace the axes of the parts that inject outliers and
     of datasets added by ``datasets``; real sets in a protocol stay as they are. ``params``
@@ -245,7 +248,7 @@ def expand(protocol: Protocol, modes: Optional[Sequence[str]] = None, datasets: 
     for m in modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; known: {', '.join(MODES)}")
-    if stand_ins:
+    if stand_ins and datasets is None:
         protocol = with_stand_ins(protocol, data_dir, warn)
     covered = {d for p in protocol.parts for d in p.datasets}
     out: Dict[str, TrialSpec] = {}
