@@ -44,6 +44,8 @@ SOURCES_COUNTS = {
     "newcollege/rrr/NewCollege_odometry_bow_tr.g2o": (12816, 12815, 650),
     "intel/vertigo/intel.g2o": (943, 942, 895),
     "intel/sesync/intel.g2o": (1728, 1727, 785),
+    "csail/sesync/CSAIL.g2o": (1045, 1044, 128),
+    "mit_killian/sesync/MIT.g2o": (808, 807, 20),
     "garage/sesync/parking-garage.g2o": (1661, 1660, 4615),
     "sphere2500/vertigo/sphere2500.g2o": (2500, 2499, 2450),
     "sphere2500/isam/sphere2500.txt": (2500, 2499, 2450),
@@ -97,7 +99,19 @@ def _read(path: str):
 
 @functools.lru_cache(maxsize=None)
 def _load(name: str):
-    return load(name)
+    """The catalogue dataset; the test is skipped (saying which files were looked for where)
+    when the data directory lacks it."""
+    try:
+        return load(name)
+    except DatasetNotFound as exc:
+        if isinstance(exc, catalogue.UnknownDataset):
+            raise
+        pytest.skip(f"needs {exc}")
+
+
+def _is_ground_truth(rel: str) -> bool:
+    """SOURCES.md's ground-truth files (every other file there is a graph)."""
+    return "groundtruth" in rel.lower() or "_GT_" in rel
 
 
 def _sources_counts(edges):
@@ -254,11 +268,35 @@ def test_isam_real_files_information(data_dir: Path) -> None:
 # catalogue
 
 
+def test_every_graph_of_sources_is_catalogued() -> None:
+    """Every graph file SOURCES.md counts is loadable by name (no data needed: the catalogue
+    against the table above)."""
+    graphs = {rel for rel in SOURCES_COUNTS if not _is_ground_truth(rel)}
+    catalogued = {catalogue.entry(n).graph for n in available()}
+    assert graphs == catalogued
+    assert catalogue.canonical_name("mit_killian") == "mit"
+    assert catalogue.canonical_name("CSAIL/sesync") == "csail"
+
+
+@pytest.mark.parametrize("name,rel,pairs", [
+    ("csail", "csail/sesync/CSAIL.g2o", 127), ("mit", "mit_killian/sesync/MIT.g2o", 20),
+])
+def test_real_sets_without_ground_truth_load_by_name(name: str, rel: str, pairs: int) -> None:
+    """SE-Sync's CSAIL and MIT Killian Court: real 2D data, no ground truth (as Intel)."""
+    ds = _load(name)
+    vertices, odometry, loops = SOURCES_COUNTS[rel]
+    assert ds.dim == 2 and ds.num_poses == len(ds.initial) == vertices
+    assert (len(ds.odometry), len(ds.loop_closures)) == (odometry, loops)
+    assert len({(e.older, e.newer) for e in ds.loop_closures}) == pairs
+    assert not ds.ground_truth and ds.ground_truth_in_graph_frame is False
+
+
 def test_catalogue_names(data_dir: Path) -> None:
     names = available()
     assert {"manhattan", "manhattan_g2o", "city10000", "ring", "ringcity", "bovisa04",
-            "bovisa06", "sphere2500", "intel", "intel/sesync", "garage", "sphere400", "torus",
-            "ais2klinik", "cubicle", "newcollege", "grid3D_small", "sphere_bignoise"} <= set(names)
+            "bovisa06", "sphere2500", "intel", "intel/sesync", "csail", "mit", "garage", "sphere400",
+            "torus", "ais2klinik", "cubicle", "newcollege", "grid3D_small",
+            "sphere_bignoise"} <= set(names)
     assert sum(n.startswith("bicocca/") for n in names) == 41
     assert set(available(present_only=True)) == set(names)
     assert catalogue.canonical_name("bicocca/B25b_0.000") == "bicocca/0.000"

@@ -168,6 +168,11 @@ def _catalogue() -> Dict[str, Entry]:
                        note="Vertigo preprocessing (943 poses)")
     c["intel/sesync"] = Entry("intel/sesync/intel.g2o", ground_truth_in_graph_frame=False,
                               note="SE-Sync preprocessing (1728 poses)")
+    c["csail"] = Entry("csail/sesync/CSAIL.g2o", ground_truth_in_graph_frame=False,
+                       note="SE-Sync CSAIL (1045 poses), no vertices (initial = chained odometry)")
+    c["mit"] = Entry("mit_killian/sesync/MIT.g2o", ground_truth_in_graph_frame=False,
+                     note="SE-Sync MIT Killian Court (808 poses); large rotational drift: undamped "
+                          "Gauss-Newton from odometry (batch or iSAM2) meets an indeterminate system")
     c["garage"] = Entry("garage/sesync/parking-garage.g2o", ground_truth_in_graph_frame=False)
     c["sphere400"] = Entry("sphere400/isam/sphere400.txt")
     c["torus"] = Entry("torus/isam/torus10000.txt", note="iSAM Torus10000")
@@ -190,6 +195,7 @@ _ALIASES = {
     "manhattan/g2o": "manhattan_g2o", "city10000/vertigo": "city10000",
     "ringcity/vertigo": "ringcity", "ring/vertigo": "ring",
     "sphere2500/vertigo": "sphere2500", "intel/vertigo": "intel",
+    "csail/sesync": "csail", "mit_killian": "mit", "mit_killian/sesync": "mit",
     "torus/isam": "torus", "torus/torus10000": "torus", "torus/torus3d": "torus/sesync",
     "grid3d_small/small": "grid3d_small", "grid3d_small/smallgrid3d": "grid3d_small",
     "grid3d_small/tinygrid3d": "grid3d_small/tiny",
