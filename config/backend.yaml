@@ -20,8 +20,14 @@
     flush_timeout: 1.0
     # s; how long a complete group waits for loop closures still in flight on the other topic (unless a later loop closure already arrived; time spent in updates does not count); [0.0, 60.0]
     reorder_window: 0.2
-    # s; how long a loop closure naming a keyframe not created yet waits for odometry: it is refused as future_keyframe once odometry continues from a keyframe stamped after it, or once no odometry edge arrived for this long since it came (time spent in updates does not count); [0.0, 3600.0]
+    # s; how long a loop closure naming a keyframe not created yet waits for odometry: it is refused as future_keyframe once odometry continues from a keyframe stamped after it, or once no odometry edge arrived for this long since it came; odometry from a keyframe not created yet waits as long (time spent in updates does not count); [0.0, 3600.0]
     hold_timeout: 10.0
+    # [ro] edges held at most while they wait for a keyframe (loop closures and odometry from a keyframe not created yet); beyond it the oldest is refused as hold_overflow; [1, 100000000]
+    max_held: 100000
+    # [ro] m and rad; when odometry stays stalled behind a lost message for hold_timeout, the chain's head is joined to where odometry goes on by an identity factor of this sigma (one odometry_gap warning) and the map continues; [0.001, 1000000.0]
+    gap_sigma: 1.0
+    # [ro] s; odometry from the chain's head stamped further after it waits hold_timeout before it goes in (it may be a dead end: refused as not_chain if the chain goes on without it); [0.0, 1000000000.0]
+    odometry_stamp_jump: 60.0
     # s; period of the diagnostics message; [0.01, 3600.0]
     diagnostics_period: 1.0
     # directory ~/save writes to ('' = $ROS_HOME/robust_backend, default ~/.ros/robust_backend)

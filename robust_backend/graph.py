@@ -45,6 +45,8 @@ REJECT_REASONS = (
     "out_of_range",
     "bad_keyframe_id",
     "solver_error",
+    "not_chain",
+    "hold_overflow",
 )
 
 # Sanity bounds (issue 8). An edge beyond them is refused as out_of_range: iSAM2's system
@@ -231,6 +233,7 @@ class Backend:
             [edge.target] if edge.target not in self.keyframe_ordinal else [])
         if self.keyframe_ordinal and edge.source not in self.keyframe_ordinal:
             raise self._unknown(edge.source)
+        self._check_chain(edge)
         for k in creates:
             if not 0 <= k <= MAX_KEYFRAME_ID:
                 raise EdgeRejected("bad_keyframe_id", f"odometry {edge.source}->{edge.target}: a new keyframe id must "
@@ -253,6 +256,19 @@ class Backend:
         group = max(self._group_of(edge.source), self._group_of(edge.target), self._next_group)
         self._queue.append((group, edge, None))
         return None
+
+    def _check_chain(self, edge: Edge) -> None:
+        """Odometry extends the chain: from its head (the newest keyframe) to a new keyframe. Odometry
+        is trusted (no robust mode judges it), so anything else, a second constraint between two
+        keyframes or a branch off an older one, would bend the map unchecked: refused as not_chain."""
+        if not self.keyframe_ordinal:
+            return
+        if edge.target in self.keyframe_ordinal:
+            raise EdgeRejected("not_chain", f"odometry {edge.source}->{edge.target}: both keyframes exist "
+                                            f"(send another constraint between them as a loop closure)")
+        if edge.source != self.newest_keyframe:
+            raise EdgeRejected("not_chain", f"odometry {edge.source}->{edge.target} branches off keyframe "
+                                            f"{edge.source}; the chain's head is keyframe {self.newest_keyframe}")
 
     def _submit_loop_closure(self, edge: Edge) -> int:
         for k in (edge.source, edge.target):

@@ -22,7 +22,14 @@ run of the same stream:
   is still in flight), or ``reorder_window`` has passed since the group became complete, not
   counting the time spent in updates (the executor may have been starved of the GIL then), so a
   long window is waited once, not once per group behind a backlog;
-* after ``flush_timeout`` without any edge everything queued is folded (end of a stream).
+* after ``flush_timeout`` without any edge everything queued is folded (end of a stream);
+* odometry from a keyframe that does not exist yet (a lost or late message before it) is held too,
+  and submitted once its source exists. When it has waited ``hold_timeout`` (update time not
+  counted): if the chain went on meanwhile it was a dead end and is refused; if the chain stalled
+  behind it (held odometry continuing from it, nothing after the head) the missing message is taken
+  as lost: one ``odometry_gap`` warning, a weak bridging factor (``gap_sigma``) from the chain's head
+  to it, and the map continues;
+* at most ``max_held`` edges are held; beyond it the oldest is refused as ``hold_overflow``.
 
 Pure Python and single-threaded: the node calls it from one worker thread, tests with a fake clock.
 """
@@ -32,7 +39,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
-from .edges import Edge, EdgeKind
+import numpy as np
+
+from .edges import Edge, EdgeKind, identity, tangent_dim
 from .graph import Backend, EdgeRejected, UpdateReport
 
 
@@ -41,6 +50,9 @@ class LiveSettings:
     reorder_window: float = 0.2  # s
     flush_timeout: float = 1.0  # s
     hold_timeout: float = 10.0  # s, not counting time spent in updates
+    max_held: int = 100000  # edges held at most (loop closures and odometry); beyond: hold_overflow
+    gap_sigma: float = 1.0  # m and rad; sigma of the identity factor bridging a lost odometry message
+    odometry_stamp_jump: float = 60.0  # s; odometry stamped further after its source waits (a dead end?)
 
 
 class Held(NamedTuple):
@@ -68,6 +80,7 @@ class FoldResult:
     reports: List[UpdateReport] = field(default_factory=list)
     refusals: List[Refusal] = field(default_factory=list)
     error: Optional[str] = None  # an exception raised by the update (counted as solver_error)
+    warnings: List[str] = field(default_factory=list)  # e.g. an odometry gap bridged (one log line each)
 
 
 class LiveGraph:
@@ -86,6 +99,12 @@ class LiveGraph:
         self._max_id: Optional[int] = None
         self._group_started: Dict[int, Tuple[float, float]] = {}  # group -> (arrival of its first keyframe, _busy then)
         self._held: List[Held] = []
+        # odometry whose source keyframe does not exist yet, by source (dict order: oldest first)
+        self._held_odometry: Dict[int, List[Held]] = {}
+        self._held_odometry_count = 0
+        self._chain_moved = (float("-inf"), 0.0)  # (arrival, _busy then) of the last odometry that extended the chain
+        self.gaps: List[Tuple[int, int]] = []  # (head, keyframe) pairs bridged after a lost odometry message
+        self._gap_notes: List[str] = []  # their warnings, until fold() hands them out
         self._next_group = 0
         self._lc_watermark = float("-inf")  # newest stamp of a loop closure received (queued or held)
         self._odom_watermark = float("-inf")  # newest stamp of a keyframe odometry continued from
@@ -104,16 +123,55 @@ class LiveGraph:
         if self._is_future(edge):
             self._held.append(Held(edge, now, self._busy))
             self._lc_watermark = max(self._lc_watermark, edge.stamp)
-            return []
+            return self._overflow()
         refusal = self._submit(edge)
         if refusal is None:
             self._lc_watermark = max(self._lc_watermark, edge.stamp)
         return [refusal] if refusal else []
 
     def _offer_odometry(self, edge: Edge, now: float) -> List[Refusal]:
+        known = self.backend.keyframe_ordinal
+        if known and ((edge.source not in known and edge.target not in known and edge.source > self._max_id)
+                      or self._jumps(edge)):
+            # its source may still come (a message before it late or lost), or a dead end stamped far ahead
+            self._held_odometry.setdefault(edge.source, []).append(Held(edge, now, self._busy))
+            self._held_odometry_count += 1
+            return self._overflow()
         refusal = self._submit(edge)
         if refusal is not None:
             return [refusal]
+        return self._extended(edge, now)
+
+    def _jumps(self, edge: Edge) -> bool:
+        """Odometry from the head stamped more than ``odometry_stamp_jump`` s after it: held (as a
+        dead end may be) until the chain goes on without it (then refused) or hold_timeout passes."""
+        head = self.backend.newest_keyframe
+        return (edge.source == head and edge.target not in self.backend.keyframe_ordinal
+                and edge.stamp - self.backend.keyframe_stamp.get(head, edge.stamp) > self.settings.odometry_stamp_jump)
+
+    def _extended(self, edge: Edge, now: float) -> List[Refusal]:
+        """The chain grew by ``edge``: new keyframes, held odometry continuing from the new head
+        submitted (the first of each; a second one from the same keyframe is a branch and refused),
+        held loop closures released or expired."""
+        return self._grown(edge, now) + self._extended_from_head(now)
+
+    def _extended_from_head(self, now: float) -> List[Refusal]:
+        """Submit the held odometry from the chain's head, then from each new head (the first of
+        each keyframe; a second one from the same keyframe is a branch and refused)."""
+        refusals: List[Refusal] = []
+        while True:
+            waiting = self._held_odometry.pop(self.backend.newest_keyframe, [])
+            self._held_odometry_count -= len(waiting)
+            if not waiting:
+                return refusals
+            first = self._submit(waiting[0].edge)
+            refusals += [r for r in [first] + [self._submit(h.edge) for h in waiting[1:]] if r is not None]
+            if first is not None:
+                return refusals
+            refusals += self._grown(waiting[0].edge, now)
+
+    def _grown(self, edge: Edge, now: float) -> List[Refusal]:
+        self._chain_moved = max(self._chain_moved, (now, self._busy))
         self._odom_watermark = max(self._odom_watermark, self.backend.keyframe_stamp.get(edge.source, edge.stamp))
         ordinal = self.backend.keyframe_ordinal
         created = sorted((ordinal[k], k) for k in {edge.source, edge.target} if ordinal.get(k, -1) >= len(self.order))
@@ -144,12 +202,17 @@ class LiveGraph:
         return None
 
     def _take_held(self, wanted: Callable[[Held], bool]) -> List[Held]:
-        """Remove and return the held edges ``wanted`` picks (arrival order kept; asked once each)."""
+        """Remove and return the held loop closures ``wanted`` picks (arrival order kept; asked once each)."""
+        return self._take(self._held, wanted)
+
+    @staticmethod
+    def _take(held: List[Held], wanted: Callable[[Held], bool]) -> List[Held]:
+        """Remove from ``held`` (in place) and return what ``wanted`` picks, in arrival order."""
         taken: List[Held] = []
         kept: List[Held] = []
-        for held in self._held:
-            (taken if wanted(held) else kept).append(held)
-        self._held = kept
+        for h in held:
+            (taken if wanted(h) else kept).append(h)
+        held[:] = kept
         return taken
 
     def _release(self) -> List[Refusal]:
@@ -168,6 +231,71 @@ class LiveGraph:
                 refusal.message += f" (held {now - held.arrival:.1f} s; {why})"
                 refusals.append(refusal)
         return refusals
+
+    def _overflow(self) -> List[Refusal]:
+        """Refuse the oldest held edges beyond ``max_held`` (counted as hold_overflow)."""
+        refusals = []
+        while self.held() > self.settings.max_held:
+            odometry = self._oldest_held_odometry()
+            if self._held and (odometry is None or self._held[0].arrival <= odometry.arrival):
+                edge = self._held.pop(0).edge
+            else:
+                edge = self._pop_oldest_odometry().edge
+            self.backend.rejected["hold_overflow"] += 1
+            refusals.append(Refusal("hold_overflow", f"more than max_held {self.settings.max_held} edges held "
+                                                     f"(waiting for their keyframes); the oldest is dropped", edge))
+        return refusals
+
+    def _oldest_held_odometry(self) -> Optional[Held]:
+        return next(iter(self._held_odometry.values()))[0] if self._held_odometry else None
+
+    def _pop_oldest_odometry(self) -> Held:
+        source = next(iter(self._held_odometry))
+        waiting = self._held_odometry[source]
+        held = waiting.pop(0)
+        if not waiting:
+            del self._held_odometry[source]
+        self._held_odometry_count -= 1
+        return held
+
+    def _odometry_expired(self, now: float) -> bool:
+        oldest = self._oldest_held_odometry()
+        return oldest is not None and self._waited(oldest.arrival, oldest.busy, now) >= self.settings.hold_timeout
+
+    def _expire_odometry(self, now: float) -> List[Refusal]:
+        """The oldest held odometry waited ``hold_timeout``. If the chain went on since it came, it is a
+        dead end: refused. Else the chain is stalled: odometry from its head that waited for being
+        stamped far ahead goes in; failing that, a lost message is the likeliest cause: bridge the gap."""
+        oldest = self._oldest_held_odometry()
+        head = self.backend.newest_keyframe
+        if self._chain_moved < (oldest.arrival, oldest.busy):
+            if head in self._held_odometry:
+                return self._extended_from_head(now)
+            bridge = self._bridge(oldest.edge) if oldest.edge.source not in self.backend.keyframe_ordinal else None
+            if bridge is not None:
+                return self._extended(bridge, now)
+        refusal = self._submit(self._pop_oldest_odometry().edge)
+        if refusal is None:
+            return self._extended(oldest.edge, now)
+        refusal.message += f" (held {now - oldest.arrival:.1f} s; the chain went on without it)"
+        return [refusal]
+
+    def _bridge(self, edge: Edge) -> Optional[Edge]:
+        """Join the chain's head to ``edge``'s source with a weak identity factor (a lost odometry
+        message) and return it; None when that is not plausible (no chain yet, stamped before the head)."""
+        head = self.backend.newest_keyframe
+        if head is None or edge.stamp < self.backend.keyframe_stamp.get(head, 0.0):
+            return None
+        dof = tangent_dim(self.backend.dim)
+        bridge = Edge(head, edge.source, identity(self.backend.dim), np.eye(dof) / self.settings.gap_sigma ** 2,
+                      EdgeKind.ODOMETRY, edge.stamp)
+        if self._submit(bridge) is not None:
+            return None
+        self.gaps.append((head, edge.source))
+        self._gap_notes.append(f"odometry gap: nothing joins keyframe {head} (the chain's head) to keyframe "
+                               f"{edge.source}, which odometry continues from; a message was lost. Bridged with a "
+                               f"weak identity factor (gap_sigma {self.settings.gap_sigma:g}) [odometry_gap]")
+        return bridge
 
     # ------------------------------------------------------------ policy
     def group_of_ordinal(self, ordinal: int) -> int:
@@ -209,7 +337,7 @@ class LiveGraph:
 
     def due(self, now: float) -> Optional[str]:
         """What :meth:`fold` would do now."""
-        if self._held_expired(now):
+        if self._held_expired(now) or self._odometry_expired(now):
             return "expire"
         if self.backend.complete_groups() and self._settled(now):
             return "step"
@@ -227,6 +355,9 @@ class LiveGraph:
         w = self.settings.reorder_window
         if self._held:
             times.append(self._hold_expires(self._held[0]))
+        oldest = self._oldest_held_odometry()
+        if oldest is not None:
+            times.append(now + self.settings.hold_timeout - self._waited(oldest.arrival, oldest.busy, now))
         if self.backend.complete_groups():
             times.append(now + max(0.0, w - self._open_time(now)))
         if self._flush_wanted():
@@ -241,8 +372,11 @@ class LiveGraph:
         if action is None:
             return result
         if action == "expire":
-            result.refusals = self._expire(lambda h: now >= self._hold_expires(h), now,
-                                           f"no odometry for hold_timeout {self.settings.hold_timeout:g} s")
+            while self._odometry_expired(now):
+                result.refusals += self._expire_odometry(now)
+            result.refusals += self._expire(lambda h: now >= self._hold_expires(h), now,
+                                            f"no odometry for hold_timeout {self.settings.hold_timeout:g} s")
+            result.warnings, self._gap_notes = self._gap_notes, []
             return result
         began = self._clock()
         try:
@@ -264,7 +398,11 @@ class LiveGraph:
     # ----------------------------------------------------------- answers
     def queue_length(self) -> int:
         """Edges received but not in iSAM2 yet (queued in the Backend or held here)."""
-        return self.backend.pending() + len(self._held)
+        return self.backend.pending() + self.held()
 
     def held(self) -> int:
-        return len(self._held)
+        """Edges held for a keyframe that does not exist yet (loop closures and odometry)."""
+        return len(self._held) + self._held_odometry_count
+
+    def held_odometry(self) -> int:
+        return self._held_odometry_count

@@ -109,7 +109,9 @@ class BackendNode(Node):
         self.dim = int(self.values["dim"])
         self.live = LiveGraph(self.backend, LiveSettings(float(self.values["reorder_window"]),
                                                          float(self.values["flush_timeout"]),
-                                                         float(self.values["hold_timeout"])))
+                                                         float(self.values["hold_timeout"]),
+                                                         int(self.values["max_held"]), float(self.values["gap_sigma"]),
+                                                         float(self.values["odometry_stamp_jump"])))
         self.types = rclpy_types()
         self._lock = threading.Lock()  # the Backend and LiveGraph
         self._stats_lock = threading.Lock()  # counters and the status snapshot
@@ -274,6 +276,8 @@ class BackendNode(Node):
                 self._refresh_status(result)
         for r in refusals:
             self.get_logger().warning(f"refused {_describe(r.edge)}: {r.message} [{r.reason}]")
+        for warning in result.warnings:
+            self.get_logger().warning(warning)
         for report in result.reports:  # faults the Backend rolled back itself (counted in backend.rejected)
             self.get_logger().debug(
                 f"update: group {report.group}, {report.keyframes} keyframes, +{report.loop_closures_added}/"
@@ -387,7 +391,8 @@ class BackendNode(Node):
             rejected=states[State.REJECTED], pending=states[State.PENDING], updates=self.backend.updates,
             queue_length=self.live.queue_length(), update_seconds=list(self.update_seconds),
             counters=dict(self.backend.rejected),
-            extra={"keyframes_received": len(self.live.order), "held_loop_closures": self.live.held()})
+            extra={"keyframes_received": len(self.live.order), "held_edges": self.live.held(),
+                   "held_odometry": self.live.held_odometry(), "odometry_gaps": len(self.live.gaps)})
         with self._stats_lock:
             self._status = status
         self._status_time = time.monotonic()

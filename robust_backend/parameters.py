@@ -97,8 +97,17 @@ def node_parameters() -> List[ParamSpec]:
                   "does not count)", 0.0, 60.0),
         ParamSpec("hold_timeout", 10.0, "s; how long a loop closure naming a keyframe not created yet waits "
                   "for odometry: it is refused as future_keyframe once odometry continues from a keyframe stamped "
-                  "after it, or once no odometry edge arrived for this long since it came (time spent in updates "
-                  "does not count)", 0.0, 3600.0),
+                  "after it, or once no odometry edge arrived for this long since it came; odometry from a keyframe "
+                  "not created yet waits as long (time spent in updates does not count)", 0.0, 3600.0),
+        ParamSpec("max_held", 100000, "edges held at most while they wait for a keyframe (loop closures and "
+                  "odometry from a keyframe not created yet); beyond it the oldest is refused as hold_overflow",
+                  1, 100000000, read_only=True),
+        ParamSpec("gap_sigma", 1.0, "m and rad; when odometry stays stalled behind a lost message for "
+                  "hold_timeout, the chain's head is joined to where odometry goes on by an identity factor of this "
+                  "sigma (one odometry_gap warning) and the map continues", 1e-3, 1e6, read_only=True),
+        ParamSpec("odometry_stamp_jump", 60.0, "s; odometry from the chain's head stamped further after it waits "
+                  "hold_timeout before it goes in (it may be a dead end: refused as not_chain if the chain goes on "
+                  "without it)", 0.0, 1e9, read_only=True),
         ParamSpec("diagnostics_period", 1.0, "s; period of the diagnostics message", 0.01, 3600.0),
         ParamSpec("output_dir", "", "directory ~/save writes to ('' = $ROS_HOME/robust_backend, "
                   "default ~/.ros/robust_backend)"),

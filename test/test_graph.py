@@ -138,17 +138,22 @@ def test_out_of_order_stamp_is_refused():
     assert err.value.reason == "out_of_order_stamp"
 
 
-def test_one_odometry_stamped_far_ahead_does_not_end_the_chain():
-    """A valid odometry edge stamped an hour ahead (a dead end the chain never continues from):
-    the next clean odometry is compared with its own source keyframe and still taken."""
+def test_odometry_must_extend_the_chain_from_its_head():
+    """Odometry is trusted (no mode judges it): a second odometry edge between two keyframes, or one
+    branching off an older keyframe, is refused as not_chain and the chain goes on from its head.
+    (A dead end stamped far ahead is held by the live layer first: test_live.py.)"""
     b = backend(update_every=1)
-    for k in range(3):
+    for k in range(4):
         b.submit(Edge(k, k + 1, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=float(k + 1)))
-    b.submit(Edge(3, 900, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=3600.0))
-    for k in range(3, 6):
+    for bad in (Edge(1, 2, gtsam.Pose2(1, 0.5, 0.2), INFO2, EdgeKind.ODOMETRY, stamp=2.0),
+                Edge(2, 900, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=3.0)):
+        with pytest.raises(EdgeRejected) as err:
+            b.submit(bad)
+        assert err.value.reason == "not_chain"
+    for k in range(4, 6):
         b.submit(Edge(k, k + 1, gtsam.Pose2(1, 0, 0), INFO2, EdgeKind.ODOMETRY, stamp=float(k + 1)))
     b.flush()
-    assert b.rejected == {} and set(range(7)) <= set(b.poses())
+    assert b.rejected == {"not_chain": 2} and sorted(b.poses()) == list(range(7))
     assert b.poses()[6].x() == pytest.approx(6.0, abs=1e-6)
 
 

@@ -26,7 +26,7 @@ from msg_adapters.types import default_rosbags_types
 from robust_backend.edges import Edge, EdgeKind
 from robust_backend.graph import MAX_ESTIMATE, REJECT_REASONS, Backend, BackendSettings, EdgeRejected
 from robust_backend.live import LiveGraph, LiveSettings
-from robust_backend.robust import MODES, make_mode
+from robust_backend.robust import MODES, State, make_mode
 
 ADAPTER_REASONS = {"bad_frame_id", "not_finite", "bad_quaternion", "not_positive_definite", "wrong_dimension",
                    "bad_stamp"}
@@ -242,7 +242,7 @@ def test_hostile_edges_through_the_live_intake(session, seed):
     assert live.queue_length() == 0
     counted = sum(v for k, v in live.backend.rejected.items() if k != "solver_error")
     assert counted == refusals
-    accepted = len(live.backend.arrivals)
+    accepted = len(live.backend.arrivals) - len(live.gaps)  # a bridged gap adds an edge nobody sent
     assert accepted + refusals == len(edges) + len(tail)
 
 
@@ -378,22 +378,87 @@ def _collect_fields(n: int) -> List[Dict[str, Any]]:
     return out
 
 
-def test_hostile_messages_into_the_live_node(tmp_path, backend_node):
-    """backend_node (subprocess, loopback) fed a ring with hostile messages in between: it stays up,
-    every message sent is in the graph or refused once (persisted document + counters), the path
-    stays finite, one warning per refusal and no traceback."""
-    from robust_backend.tools import live_run as H
+def _ring_with_hostile_messages():
+    """The clean synthetic ring as messages, and the same with the 200 hostile messages in its middle."""
     from msg_adapters.types import rclpy_types
-    from robust_backend import persist
     from robust_backend.datasets import synthetic
     from robust_backend.datasets.stream import robot_stream
+    from robust_backend.tools import live_run as H
 
     types = rclpy_types()
-    stream = robot_stream(synthetic.generate("synthetic_ring"))
+    world = synthetic.generate("synthetic_ring")
+    stream = robot_stream(world)
     clean = H.stream_messages(stream, types)
     hostile = [(n % 2 == 1, _message(types, f)) for n, f in enumerate(_collect_fields(200))]
     half = len(clean) // 2
-    messages = clean[:half] + hostile + clean[half:]
+    return world, stream, clean, hostile, clean[:half] + hostile + clean[half:]
+
+
+def _live_graph_run(mode: str, messages) -> LiveGraph:
+    """Messages -> adapters -> LiveGraph (what the node's worker runs), a fake clock, until all is folded."""
+    clock = [0.0]
+    live = LiveGraph(Backend(make_mode(mode, 2, {"rrr.odometry_rate": 0.0}), BackendSettings(dim=2)),
+                     LiveSettings(0.2, 1.0), clock=lambda: clock[0])
+    for is_lc, msg in messages:
+        clock[0] += 0.001
+        try:
+            edge = odometry_to_edge(msg, 2, EdgeKind.LOOP_CLOSURE if is_lc else EdgeKind.ODOMETRY)
+        except AdapterError:
+            continue
+        live.offer(edge, clock[0])
+        while live.fold(clock[0]).action:
+            pass
+    for _ in range(100):
+        clock[0] += 1.0
+        if live.fold(clock[0]).action is None and live.queue_length() == 0:
+            break
+    return live
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_hostile_messages_leave_the_clean_map_in_every_mode(mode):
+    """The clean ring with 200 hostile messages in its middle gives every keyframe of the clean ring
+    and an estimate within 1 % RMSE of the clean ring alone: no hostile odometry edge goes in (odometry
+    is not judged by any mode), and each robust mode rejects the valid-looking hostile loop closures.
+    gauss takes every well-formed loop closure by definition: it must equal the clean ring plus exactly
+    the hostile loop closures it took."""
+    from robust_backend.evaluation.metrics import position_rmse
+
+    world, stream, clean, hostile, mixed = _ring_with_hostile_messages()
+    reference = _live_graph_run(mode, clean).backend
+    live = _live_graph_run(mode, mixed)
+    poses = live.backend.poses()
+    assert sorted(poses) == sorted(reference.poses()) == sorted(world.ground_truth)
+    odometry = lambda b: [(e.source, e.target, e.stamp) for e in b.odometry]  # noqa: E731
+    assert odometry(live.backend) == odometry(reference)
+    clean_lcs = {(e.source, e.target, round(e.stamp, 6)) for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE}
+    taken = [lc.edge for i, lc in live.backend.loop_closures.items()
+             if live.backend.decisions[i].state is State.ACCEPTED
+             and (lc.edge.source, lc.edge.target, round(lc.edge.stamp, 6)) not in clean_lcs]
+    rmse = position_rmse(poses, world.ground_truth)
+    if mode == "gauss":
+        assert taken, "the hostile draws hold well-formed loop closures (else this test checks nothing)"
+        with_them = Backend(make_mode("gauss", 2), BackendSettings(dim=2))
+        for edge in list(reference.arrivals) + taken:  # the loop closures last: gauss's optimum is order-free
+            with_them.submit(edge)
+        with_them.flush()
+        expected = position_rmse(with_them.poses(), world.ground_truth)
+    else:
+        assert taken == [], [(e.source, e.target) for e in taken]
+        expected = position_rmse(reference.poses(), world.ground_truth)
+    assert rmse == pytest.approx(expected, rel=0.01), (rmse, expected)
+
+
+def test_hostile_messages_into_the_live_node(tmp_path, backend_node):
+    """backend_node (subprocess, loopback) fed a ring with hostile messages in between: it stays up,
+    every message sent is in the graph or refused once (persisted document + counters), one warning
+    per refusal and no traceback, and the map is the clean ring's: every keyframe in the path, the
+    estimate within 1 % RMSE of the clean ring alone, no hostile loop closure accepted."""
+    from robust_backend.tools import live_run as H
+    from robust_backend import persist
+    from robust_backend.evaluation.metrics import position_rmse
+
+    world, stream, clean, hostile, messages = _ring_with_hostile_messages()
     state = tmp_path / "state.json"
     domain = H.private_domain()
     node = H.NodeProcess(domain, {"mode": "dcs", "flush_timeout": 0.5, "diagnostics_period": 0.25,
@@ -432,9 +497,17 @@ def test_hostile_messages_into_the_live_node(tmp_path, backend_node):
     lost = [(e.source, e.target) for e in stream.edges if e.kind is EdgeKind.ODOMETRY and (e.source, e.target) not in in_graph]
     assert lost == [], (lost[:5], counters)
     assert sum(1 for line in log.splitlines() if "WARN" in line and "refused" in line) == refused
-    poses = rec.paths[-1][1].poses
-    xy = np.array([[p.pose.position.x, p.pose.position.y] for p in poses])
-    assert len(poses) == int(rec.diagnostics["keyframes"]) and np.all(np.isfinite(xy)) and float(np.abs(xy).max()) < MAX_ESTIMATE
+    order = H.keyframe_order(stream)
+    assert len(rec.paths[-1][1].poses) == len(order) == int(rec.diagnostics["keyframes"])
+    assert rec.diagnostics.get("odometry_gaps") == "0"
+    poses = H.final_poses(rec, order)
+    reference = _live_graph_run("dcs", clean).backend.poses()
+    assert position_rmse(poses, world.ground_truth) == pytest.approx(position_rmse(reference, world.ground_truth), rel=0.01)
+    clean_lcs = {(e.source, e.target) for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE}
+    last = {(m.header.frame_id, m.child_frame_id, m.header.stamp.sec, m.header.stamp.nanosec): ok
+            for _, ok, m in sorted(rec.decisions, key=lambda d: d[0])}
+    accepted = {(int(k[0]), int(k[1])) for k, ok in last.items() if ok}
+    assert accepted <= clean_lcs, sorted(accepted - clean_lcs)
     TALLY["live_node"] = Counter(inputs=len(hostile), accepted=len(doc["edges"]) - len(clean), **{
         f"rejected.{k}": v for k, v in counters.items()})
     print(f"\nlive node: {len(hostile)} hostile messages among {len(clean)} good ones; refused {counters}")

@@ -124,7 +124,24 @@ def test_a_dead_end_odometry_stamped_far_ahead_does_not_expire_held_loop_closure
     assert live.offer(Edge(3, 900, gtsam.Pose2(1, 0, 0), np.eye(3) * 10, EdgeKind.ODOMETRY, 3600.0), 0.01) == []
     for e in odo[3:5]:
         assert live.offer(e, 0.02) == []
-    assert live.held() == 0 and live.backend.loop_closures[0].edge is early
+    # the dead end waits (it may be a robot that paused an hour); the chain went on from 3 without it,
+    # so after hold_timeout it is refused as a branch, never in the graph
+    assert live.held() == 1 and live.backend.loop_closures[0].edge is early
+    result = live.fold(10.5)
+    assert result.action == "expire" and [r.reason for r in result.refusals] == ["not_chain"]
+    assert live.held() == 0 and 900 not in live.backend.keyframe_ordinal
+
+
+def test_odometry_stamped_far_ahead_goes_in_when_nothing_contradicts_it():
+    """A robot that stood still for an hour: its next odometry edge waits hold_timeout, then extends the chain."""
+    live, clock = _live(settings=BackendSettings(update_every=10))
+    for e in _odometry(3):
+        live.offer(e, 0.0)
+    assert live.offer(Edge(3, 4, gtsam.Pose2(1, 0, 0), np.eye(3) * 10, EdgeKind.ODOMETRY, 3600.0), 0.0) == []
+    assert live.held() == 1 and 4 not in live.backend.keyframe_ordinal
+    result = live.fold(10.5)
+    assert result.action == "expire" and result.refusals == [] and live.held() == 0
+    assert live.order[-1] == 4 and live.backend.keyframe_stamp[4] == 3600.0
 
 
 def test_held_loop_closure_survives_an_odometry_stall_and_expires_after_hold_timeout():
@@ -274,3 +291,81 @@ def test_an_edge_arriving_cuts_the_final_passes_and_the_next_idle_flush_runs_the
     assert live.fold(2.0).action == "flush"
     assert backend.final_passes > 1 and not backend.unconverged()
     assert live.due(10.0) is None
+
+
+def test_late_odometry_is_held_until_its_source_exists():
+    """Odometry whose source keyframe has not arrived (the edge before it late) waits for it."""
+    live, clock = _live(settings=BackendSettings(update_every=3))
+    odo = _odometry(8)
+    for e in odo[:3]:
+        live.offer(e, 0.0)
+    for e in odo[4:]:  # 3->4 comes last
+        assert live.offer(e, 0.1) == []
+    assert live.held() == 4 and live.held_odometry() == 4 and live.order == [0, 1, 2, 3]
+    assert live.offer(odo[3], 0.2) == []
+    assert live.held() == 0 and live.order == list(range(9)) and live.gaps == []
+
+
+def test_a_lost_odometry_message_is_bridged_and_every_later_keyframe_kept():
+    """A gap that never fills (a sample lost by DDS): after hold_timeout one warning, a weak bridging
+    factor from the chain's head, and the map goes on: every later keyframe and loop closure is in."""
+    live, clock = _live(settings=BackendSettings(update_every=3))
+    odo = _odometry(12)
+    for e in odo[:5]:
+        live.offer(e, 0.0)
+    lc = Edge(11, 2, gtsam.Pose2(-9, 0, 0), np.eye(3) * 10, EdgeKind.LOOP_CLOSURE, 11.0)
+    for e in odo[6:]:  # 5->6 is lost
+        assert live.offer(e, 0.5) == []
+    assert live.offer(lc, 0.5) == []
+    log: list = []
+    clock.t = 5.0
+    _drain(live, clock, log)
+    assert live.gaps == [] and live.held() == 7  # still waiting: 5->6 may be late
+    clock.t = 10.6
+    result = live.fold(clock.t)
+    assert result.action == "expire" and result.refusals == [] and live.gaps == [(5, 6)]
+    assert len(result.warnings) == 1 and "odometry_gap" in result.warnings[0]
+    for clock.t in (20.0, 30.0):  # fold the groups, then the idle flush
+        _drain(live, clock, log)
+    assert log == [] and live.held() == 0 and live.queue_length() == 0
+    poses = live.backend.poses()
+    assert sorted(poses) == list(range(13)) and live.backend.decisions[0].state.name == "ACCEPTED"
+    assert all(np.isfinite(p.x()) for p in poses.values())
+
+
+def test_a_dead_end_odometry_from_an_unknown_keyframe_is_refused_once_the_chain_goes_on():
+    live, clock = _live(settings=BackendSettings(update_every=3))
+    odo = _odometry(8)
+    for e in odo[:3]:
+        live.offer(e, 0.0)
+    assert live.offer(Edge(500, 501, gtsam.Pose2(1, 0, 0), np.eye(3), EdgeKind.ODOMETRY, 4.0), 0.0) == []
+    for e in odo[3:]:
+        live.offer(e, 1.0)
+    clock.t = 10.5
+    result = live.fold(clock.t)
+    assert [r.reason for r in result.refusals] == ["future_keyframe"] and live.gaps == []
+    assert 501 not in live.backend.keyframe_ordinal and live.held() == 0
+
+
+def test_held_edges_are_bounded():
+    live, clock = _live(settings=BackendSettings(update_every=3))
+    live.settings.max_held = 3
+    for e in _odometry(2):
+        live.offer(e, 0.0)
+    refusals = []
+    for k in range(5):
+        refusals += live.offer(Edge(10 + k, 0, gtsam.Pose2(), np.eye(3), EdgeKind.LOOP_CLOSURE, 10.0 + k), 0.1 * k)
+    assert [r.reason for r in refusals] == ["hold_overflow"] * 2 and live.held() == 3
+    assert [r.edge.source for r in refusals] == [10, 11] and live.backend.rejected["hold_overflow"] == 2
+
+
+def test_odometry_between_existing_keyframes_or_off_an_old_one_is_refused_as_not_chain():
+    """Odometry is not judged by a robust mode, so it must extend the chain from its head."""
+    live, clock = _live(settings=BackendSettings(update_every=3))
+    for e in _odometry(5):
+        live.offer(e, 0.0)
+    twice = Edge(1, 2, gtsam.Pose2(1, 0.5, 0.2), np.eye(3) * 100, EdgeKind.ODOMETRY, 2.0)
+    branch = Edge(2, 9, gtsam.Pose2(1, 0.5, 0.2), np.eye(3) * 100, EdgeKind.ODOMETRY, 3.0)
+    refusals = live.offer(twice, 0.1) + live.offer(branch, 0.1)
+    assert [r.reason for r in refusals] == ["not_chain", "not_chain"]
+    assert 9 not in live.backend.keyframe_ordinal

@@ -351,9 +351,11 @@ def _decided(rec: Recording) -> set:
 
 def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple[bool, Any]]] = None,
              params: Optional[Dict[str, Any]] = None, timeout: float = 90.0, n_lc: Optional[int] = None,
-             before_stop=None, bag: Optional[Path] = None, domain: Optional[int] = None) -> LiveRun:
+             before_stop=None, bag: Optional[Path] = None, domain: Optional[int] = None,
+             depth: Optional[int] = None) -> LiveRun:
     """Start backend_node in ``mode``, feed it (``bag`` with play_bag, else ``messages`` or ``stream``
-    published from here), wait until it has folded every edge of ``stream``, stop it (SIGINT)."""
+    published from here, keep-last ``depth``, default all of them), wait until it has folded every
+    edge of ``stream``, stop it (SIGINT)."""
     from ..edges import EdgeKind
 
     workdir = Path(workdir)
@@ -371,7 +373,7 @@ def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple
     try:
         ros = Ros(domain)
         if bag is None:
-            ros.publishers(len(messages))
+            ros.publishers(depth or len(messages))
         ros.wait_for_node()
         start = time.monotonic()
         if bag is None:
