@@ -23,7 +23,7 @@ from typing import Callable, List, Optional, Tuple
 import gtsam
 
 from . import child
-from .passes import MAX_ESTIMATE, SolverFault, converge, error_text, estimate_is_sane, fresh_isam, pose_positions
+from .passes import SolverFault, converge, damped_solve, error_text, pose_positions, robust_fresh_isam, rose
 
 log = logging.getLogger(__name__)
 
@@ -81,22 +81,38 @@ class RestartAside:
 def solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, dim: int, offset: float,
           relinearize: Tuple[float, int], passes: Tuple[int, float, float]) -> Tuple[gtsam.Values, int, List[str]]:
     """The restart's passes (Backend._restart_from_odometry, sequential form): rebuild at the
-    guess, then converge; (the last pass's linearisation point, passes after the first, faults)."""
+    guess, then converge, each pass as Backend._relinearize_all (damped where Gauss-Newton fails
+    or raises the objective); (the last pass's linearisation point, passes after the first, faults)."""
     faults: List[str] = []
-    _, _, _, estimate = fresh_isam(graph, start, *relinearize)
-    if not estimate_is_sane(estimate, estimate, dim):
-        raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
-    state = {"point": start, "estimate": estimate}
+
+    def rebuild(point: gtsam.Values) -> gtsam.Values:  # Backend._rebuild (SolverFault when it cannot)
+        _, _, _, estimate, fallback = robust_fresh_isam(graph, point, *relinearize, dim)
+        if fallback:  # a recovered step: a warning, as in the Backend
+            log.warning("batch step of %d factors: %s", graph.size(), fallback)
+        return estimate
+
+    state = {"point": start, "estimate": rebuild(start)}
+    error_tolerance = passes[2]
 
     def relinearize_all() -> bool:
+        before = float(graph.error(state["estimate"])) + offset
         try:
-            _, _, _, rebuilt = fresh_isam(graph, state["estimate"], *relinearize)
-            if not estimate_is_sane(rebuilt, rebuilt, dim):
-                raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
+            rebuilt = rebuild(state["estimate"])
         except Exception as err:
             faults.append(f"final relinearization failed, kept the incremental estimate: {error_text(err)}")
             return False
-        state["point"], state["estimate"] = state["estimate"], rebuilt
+        after = float(graph.error(rebuilt)) + offset
+        if not rose(before, after, error_tolerance):
+            state["point"], state["estimate"] = state["estimate"], rebuilt
+            return True
+        try:
+            point = damped_solve(graph, state["estimate"])
+            rebuilt = rebuild(point)
+        except Exception as err:
+            faults.append(f"final relinearization raised the objective ({before:.6g} -> {after:.6g}) and the damped "
+                          f"step failed, kept the estimate before it: {error_text(err)}")
+            return False
+        state["point"], state["estimate"] = point, rebuilt
         return True
 
     done, _ = converge(relinearize_all, lambda: pose_positions(state["estimate"], dim),

@@ -22,8 +22,8 @@ import numpy as np
 from . import child, final_restart
 from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, pose_vector, tangent_dim
 from .final_restart import RestartAside
-from .passes import (MAX_ESTIMATE, SolverFault, converge, error_text as _text, estimate_is_sane, fresh_isam,
-                     new_isam, pose_positions)
+from .passes import (MAX_ESTIMATE, SolverFault, converge, damped_solve, error_text as _text, estimate_is_sane,
+                     fresh_isam, new_isam, pose_positions, robust_fresh_isam, rose)
 from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
                           gaussian_noise, pose_key, prior_factor)
 
@@ -31,6 +31,12 @@ log = logging.getLogger(__name__)
 
 # Bound on the end-of-stream calls of a mode's finish() (each non-empty one is one iSAM2 update).
 MAX_FINISH_ROUNDS = 10000
+
+# After a fault left a QR iSAM2 (passes.robust_fresh_isam: GTSAM's Cholesky called the system
+# indeterminate), this many updates run on it before a Cholesky rebuild is tried again (doubling
+# each time that fails): QR is slower (1.7x outlier-free Manhattan, several times when outliers
+# make the graph dense).
+CHOLESKY_RETRY_UPDATES = 10
 
 # Reasons an edge is refused; each is a counter in the diagnostics.
 REJECT_REASONS = (
@@ -66,6 +72,9 @@ class _Transaction:
     lc_factor_indices: Dict[int, List[int]]
     in_graph: set
     removed: Dict[int, object] = field(default_factory=dict)  # slot -> factor removed by the update
+    # a batch retry (Backend._transaction(batch=True)) builds new iSAM2s and leaves this one as it
+    # was: its rollback puts it back (isam, its linearisation point)
+    isam: Optional[Tuple[Any, Any]] = None
 
 
 @dataclass
@@ -117,6 +126,16 @@ class UpdateReport:
     error: Optional[str] = None
 
 
+class _NewFactors:
+    """The part of an ISAM2Result that Backend._record_factor_indices reads (a batch update's)."""
+
+    def __init__(self, slots: List[int]) -> None:
+        self._slots = slots
+
+    def getNewFactorsIndices(self) -> List[int]:  # noqa: N802 (GTSAM's name)
+        return self._slots
+
+
 class EdgeRejected(Exception):
     """An edge the graph refuses; ``reason`` is one of REJECT_REASONS."""
 
@@ -165,6 +184,9 @@ class Backend:
         self._isolated: set = set()  # loop closures refused by the solver (solver_error), never re-decided
         self.faults: List[str] = []  # one line per solver fault (rolled back), newest last
         self._tx: Optional[_Transaction] = None
+        self._batch = False  # updates are fresh iSAM2s over every factor (a failed update's retry)
+        self._cholesky_backoff = CHOLESKY_RETRY_UPDATES
+        self._cholesky_retry_at = 0  # self.updates from which a QR iSAM2 is rebuilt by Cholesky again
         self._relinearized_at = 0  # self.updates at the last final relinearization
         self._mode_unfinished = False  # a flush's finish rounds were cut short (flush)
         self.final_passes = 0  # full relinearisations the last flush ran (diagnostics)
@@ -481,11 +503,17 @@ class Backend:
     def _relinearize_all(self) -> bool:
         """Relinearise every factor at the current estimate: a fresh iSAM2 over the same factors
         (factor slots renumbered), kept only when it succeeds with a sane estimate; then the mode's
-        refresh (MM's components at the new estimate)."""
+        refresh (MM's components at the new estimate). A Gauss-Newton step that fails is replaced
+        by a damped one (:meth:`_rebuild`); one that raises the objective (more than
+        final_error_tolerance of it: undamped Gauss-Newton overshooting far from the optimum) is
+        undone and solved by Levenberg-Marquardt from where it started (passes.damped_solve), the
+        iSAM2 rebuilt there. Where Gauss-Newton converges this costs one objective per pass."""
         try:
             factors = self._factors_by_slot()
             if not factors:
                 return False
+            before = self.objective()
+            kept = (self.isam, self._theta_ref, self._estimate, self._lc_factor_indices), self.mode.state()
             rebuilt = self._rebuild(factors, self._estimate, self._lc_factor_indices)
             if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
@@ -495,17 +523,53 @@ class Backend:
         self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
         self._refresh_mode()
         self._poses = None
+        after = self.objective()
+        if not rose(before, after, self.settings.final_error_tolerance):
+            return True
+        (self.isam, self._theta_ref, self._estimate, self._lc_factor_indices), state = kept
+        self.mode.set_state(state)
+        self._poses = None
+        try:
+            graph = gtsam.NonlinearFactorGraph()
+            for slot in sorted(factors):
+                graph.add(factors[slot])
+            start = damped_solve(graph, self._estimate)
+            rebuilt = self._rebuild(factors, start, self._lc_factor_indices)
+            if not self._estimate_is_sane(rebuilt[2], rebuilt[2]):
+                raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
+        except Exception as err:
+            self._fault(f"final relinearization raised the objective ({before:.6g} -> {after:.6g}) and the damped "
+                        f"step failed, kept the estimate before it: {_text(err)}")
+            return False
+        log.info("final relinearization raised the objective (%.6g -> %.6g): Levenberg-Marquardt instead", before, after)
+        self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
+        self._refresh_mode()
+        self._poses = None
         return True
 
-    def _rebuild(self, factors: Dict[int, Any], estimate: gtsam.Values, lc_factor_indices: Dict[int, List[int]]):
+    def _rebuild(self, factors: Dict[int, Any], estimate: gtsam.Values, lc_factor_indices: Dict[int, List[int]],
+                 cholesky_only: bool = False):
         """A fresh iSAM2 over ``factors`` (old slot -> factor, in slot order) started at ``estimate``
-        (one batch relinearisation): (isam, its linearisation point, estimate, ``lc_factor_indices``
-        renumbered to the new slots). Shared by the final relinearisations and the rollback."""
+        (one batch relinearisation; by QR or damped where Gauss-Newton by Cholesky fails:
+        passes.robust_fresh_isam, a warning then): (isam, its linearisation point, estimate, ``lc_factor_indices`` renumbered
+        to the new slots). Shared by the final relinearisations, the rollback and the batch retry
+        of a failed update. ``cholesky_only``: a plain batch step by Cholesky, raising when it fails
+        (:meth:`_back_to_cholesky`)."""
         graph = gtsam.NonlinearFactorGraph()
         for slot in sorted(factors):
             graph.add(factors[slot])
-        isam, theta_ref, result, estimate = fresh_isam(graph, estimate, self.settings.relinearize_threshold,
-                                                       self.settings.relinearize_skip)
+        if cholesky_only:
+            isam, theta_ref, result, estimate = fresh_isam(graph, estimate, self.settings.relinearize_threshold,
+                                                           self.settings.relinearize_skip)
+            if not self._estimate_is_sane(estimate, estimate):
+                raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
+        else:
+            isam, theta_ref, result, estimate, fallback = robust_fresh_isam(
+                graph, estimate, self.settings.relinearize_threshold, self.settings.relinearize_skip, self.dim)
+            if fallback:  # a recovered step (the same factors): a warning, not a fault
+                log.warning("batch step of %d factors: %s", graph.size(), fallback)
+            if _factorization(isam) == "QR":
+                self._cholesky_retry_at = self.updates + self._cholesky_backoff
         moved = dict(zip(sorted(factors), (int(i) for i in result.getNewFactorsIndices())))
         renumbered = {lc: [moved[s] for s in slots if s in moved] for lc, slots in lc_factor_indices.items()}
         return isam, theta_ref, estimate, renumbered
@@ -523,8 +587,27 @@ class Backend:
         reports.extend(self.flush())
         return reports
 
+    def _back_to_cholesky(self) -> None:
+        """A QR iSAM2 left by a fault (:data:`CHOLESKY_RETRY_UPDATES`) rebuilt by Cholesky at the
+        current estimate (one batch step) once its updates are due; when Cholesky still finds the
+        system indeterminate, the QR iSAM2 stays twice as long."""
+        if _factorization(self.isam) != "QR" or self.updates < self._cholesky_retry_at:
+            return
+        try:
+            rebuilt = self._rebuild(self._factors_by_slot(), self._estimate, self._lc_factor_indices, cholesky_only=True)
+        except Exception as err:
+            self._cholesky_backoff *= 2
+            self._cholesky_retry_at = self.updates + self._cholesky_backoff
+            log.info("the iSAM2 stays QR for %d updates: %s", self._cholesky_backoff, _text(err))
+            return
+        self._cholesky_backoff = CHOLESKY_RETRY_UPDATES
+        self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
+        self._refresh_mode()
+        self._poses = None
+
     def _update(self, group: int) -> UpdateReport:
         start = time.perf_counter()
+        self._back_to_cholesky()
         batch = [entry for entry in self._queue if entry[0] == group]
         self._queue = [entry for entry in self._queue if entry[0] != group]
         self._next_group = group + 1
@@ -580,48 +663,81 @@ class Backend:
         """One iSAM2 update (see :meth:`_apply_unsafe`) that never raises.
 
         A failed update (any GTSAM exception: indeterminate system, NaN error; or an estimate that
-        is not finite / leaves MAX_ESTIMATE) is rolled back to the last good graph and values. Then
-        the offending factors are isolated: the group goes in without its new loop closures, and
-        these one at a time; a loop closure that still fails is refused (rejected, ``solver_error``).
-        Odometry that fails on its own is retried once with unit information (counted too)."""
+        is not finite / leaves MAX_ESTIMATE) is rolled back to the last good graph and values and
+        tried again in batch (:meth:`_attempt`: the same factors, nothing lost). When that fails
+        too, the offending factors are isolated: the group goes in without its new loop closures,
+        and these one at a time; a loop closure that still fails is refused (rejected,
+        ``solver_error``). Odometry that fails on its own is folded with unit information (counted
+        too): every keyframe created gets a value, the map is never cut short."""
         try:
-            return self._transaction(graph, values, selection, touched)
+            return self._attempt(graph, values, selection, touched,
+                                 f"update of {graph.size()} factors + {len(selection.add)} loop closures")
         except Exception as err:
             self._fault(f"update of {graph.size()} factors + {len(selection.add)} loop closures failed, "
                         f"rolled back: {_text(err)}")
         rest = Selection(add=[], remove=list(selection.remove), decided=list(selection.decided))
         changed: List[int] = []
         try:
-            changed = self._transaction(graph, values, rest, [])
+            changed = self._attempt(graph, values, rest, [], "update without its new loop closures")
         except Exception as err:
             if not odometry:
                 self._fault(f"update failed without its new loop closures too, rolled back: {_text(err)}")
                 self.rejected["solver_error"] += 1
             else:
-                try:
-                    fallback, fallback_values, _ = self._odometry_graph(odometry, fallback=True)
-                    changed = self._transaction(fallback, fallback_values, rest, [])
-                    self._fault(f"odometry {odometry[0].source}..{odometry[-1].target} failed ({_text(err)}); "
-                                f"folded with unit information instead")
-                except Exception as err2:
-                    self._fault(f"odometry {odometry[0].source}..{odometry[-1].target} failed even with unit "
-                                f"information, left out: {_text(err2)}")
-                self.rejected["solver_error"] += 1
+                changed = self._fold_weak_odometry(odometry, rest, err)
         empty = gtsam.NonlinearFactorGraph()
         for index in selection.add:
             try:
-                changed += self._transaction(empty, gtsam.Values(), Selection(add=[index]), [index])
+                changed += self._attempt(empty, gtsam.Values(), Selection(add=[index]), [index], f"loop closure {index}")
             except Exception as err:
                 edge = self.loop_closures[index].edge
                 self._fault(f"loop closure {index} ({edge.source} -> {edge.target}) isolated: {_text(err)}")
                 changed += self._isolate([index])
         return changed
 
-    def _transaction(self, graph, values, selection: Selection, touched: List[int]) -> List[int]:
-        """:meth:`_apply_unsafe`, rolled back (and re-raised) when it fails."""
+    def _fold_weak_odometry(self, odometry: List[Edge], rest: Selection, err: Exception) -> List[int]:
+        """The group's odometry, which failed with its own information, folded with unit
+        information (a weak factor: the keyframes get their values, composed along it); a fault,
+        counted as solver_error."""
+        self.rejected["solver_error"] += 1
+        span = f"odometry {odometry[0].source}..{odometry[-1].target}"
+        fallback, fallback_values, _ = self._odometry_graph(odometry, fallback=True)
+        try:
+            changed = self._attempt(fallback, fallback_values, rest, [], f"{span} with unit information")
+        except Exception as err2:
+            # not met in practice: the graph before this update was just solved, and a batch step
+            # falls back to Levenberg-Marquardt and QR
+            self._fault(f"{span} failed even with unit information, left out: {_text(err2)}")
+            return []
+        self._fault(f"{span} failed ({_text(err)}); folded with unit information instead")
+        return changed
+
+    def _attempt(self, graph, values, selection: Selection, touched: List[int], what: str) -> List[int]:
+        """:meth:`_transaction`, and when it fails (rolled back) the same update once more in batch:
+        a fresh iSAM2 over every factor, damped where Gauss-Newton fails (passes.robust_fresh_isam).
+        An incremental update can meet an indeterminate system that a batch step over the same
+        factors does not (iSAM2's stale linearisation points and constrained ordering: CSAIL's
+        odometry of information 4e8 at keyframes 91-100). A fault line when the batch retry was
+        needed; raises the incremental error when it failed too."""
+        try:
+            return self._transaction(graph, values, selection, touched)
+        except Exception as err:
+            first = err
+        try:
+            changed = self._transaction(graph, values, selection, touched, batch=True)
+        except Exception as err:
+            log.debug("%s: the batch retry failed too: %s", what, _text(err))
+            raise first
+        self._fault(f"{what} failed incrementally, rolled back and solved in batch: {_text(first)}")
+        return changed
+
+    def _transaction(self, graph, values, selection: Selection, touched: List[int], batch: bool = False) -> List[int]:
+        """:meth:`_apply_unsafe`, rolled back (and re-raised) when it fails. ``batch``: its iSAM2
+        updates are fresh iSAM2s over every factor (:meth:`_batch_update`)."""
         tx = _Transaction(self.isam.getFactorsUnsafe().size(), self._estimate, dict(self._lc_factor_indices),
-                          set(self._in_graph))
+                          set(self._in_graph), isam=(self.isam, self._theta_ref) if batch else None)
         self._tx = tx
+        self._batch = batch
         try:
             return self._apply_unsafe(graph, values, selection, touched)
         except Exception:
@@ -629,9 +745,12 @@ class Backend:
             raise
         finally:
             self._tx = None
+            self._batch = False
 
     def _isam_update(self, graph, values, remove: List[int]):
         """iSAM2 update that remembers the factors it removes (for a rollback)."""
+        if self._batch:
+            return self._batch_update(graph, values, remove)
         if self._tx is not None and remove:
             factors = self.isam.getFactorsUnsafe()
             for slot in remove:
@@ -639,9 +758,35 @@ class Backend:
                     self._tx.removed[slot] = factors.at(slot)
         return self.isam.update(graph, values, remove)
 
+    def _batch_update(self, graph, values, remove: List[int]) -> "_NewFactors":
+        """An iSAM2 update as a fresh iSAM2 over the factors kept and ``graph``'s, started at the
+        estimate and ``values`` (:meth:`_rebuild`); ``self.isam`` is replaced, not changed.
+        ``_lc_factor_indices`` is renumbered; the slots of ``graph``'s factors are returned as an
+        update's result gives them."""
+        factors = self._factors_by_slot()
+        for slot in remove:
+            factors.pop(slot, None)
+        base = self.isam.getFactorsUnsafe().size()
+        for i in range(graph.size()):
+            factors[base + i] = graph.at(i)
+        start = gtsam.Values(self._estimate)
+        start.insert(values)
+        self.isam, self._theta_ref, self._estimate, renumbered = self._rebuild(
+            factors, start, {**self._lc_factor_indices, -1: [base + i for i in range(graph.size())]})
+        new_slots = renumbered.pop(-1)
+        self._lc_factor_indices = renumbered
+        return _NewFactors(new_slots)
+
     def _rollback(self, tx: _Transaction) -> None:
         """A new iSAM2 from the factors in the graph before the failed update (those it removed put
-        back, those it added dropped) and the last good estimate; factor slots are renumbered."""
+        back, those it added dropped) and the last good estimate; factor slots are renumbered.
+        After a batch retry the iSAM2 before it is put back as it was."""
+        if tx.isam is not None:
+            self.isam, self._theta_ref = tx.isam
+            self._estimate, self._lc_factor_indices = tx.estimate, dict(tx.lc_factor_indices)
+            self._in_graph = set(tx.in_graph)
+            self._poses = None
+            return
         current = self.isam.getFactorsUnsafe()
         factors: Dict[int, Any] = {}
         for slot in range(tx.size):
@@ -799,6 +944,11 @@ class Backend:
         return changed
 
     # -------------------------------------------------------------- answers
+    def folded_keyframes(self) -> int:
+        """How many keyframes are in iSAM2 (the first, and one per folded odometry edge), without
+        reading every pose out of the estimate as :meth:`poses` does (the live status asks often)."""
+        return len(self.odometry) + 1 if self.odometry else 0
+
     def poses(self) -> Dict[int, Pose]:
         """The current estimate of every keyframe folded into iSAM2."""
         if self._poses is None:
@@ -810,6 +960,10 @@ class Backend:
 
     def in_graph(self, index: int) -> bool:
         return index in self._in_graph
+
+
+def _factorization(isam: gtsam.ISAM2) -> str:
+    return isam.params().getFactorization()
 
 
 def _is_id(k) -> bool:

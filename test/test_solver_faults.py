@@ -3,8 +3,14 @@ and an ill-conditioned update are each caught in Backend._apply, rolled back to 
 the offending loop closure isolated (rejected, counted as solver_error, reported) and the graph
 goes on: later edges still go in and the estimate matches a run without the bad edge.
 
+Issue 20: what GTSAM's Cholesky calls indeterminate but is well posed (its test on consecutive
+diagonal entries of R: a near-singular loop closure, odometry of very unequal information) goes in
+after all, solved in batch by QR: no loop closure lost, no odometry weakened. And whatever fails,
+every keyframe created stays in the estimate (the map is never cut short).
+
 Real GTSAM throughout; the NaN / raising / jumping factors are real ``gtsam.CustomFactor`` s added
-by a small robust mode (a subclass of ``gauss``) that the test builds for the purpose.
+by a small robust mode (a subclass of ``gauss``) that the test builds for the purpose; one test
+makes Cholesky fail on purpose (an iSAM2 subclass).
 """
 from __future__ import annotations
 
@@ -15,6 +21,8 @@ import gtsam
 import numpy as np
 import pytest
 
+from robust_backend import graph as graph_module
+from robust_backend import passes
 from robust_backend.edges import Edge, EdgeKind
 from robust_backend.graph import MAX_ESTIMATE, Backend, BackendSettings
 from robust_backend.live import LiveGraph, LiveSettings
@@ -68,27 +76,35 @@ def positions(b: Backend) -> np.ndarray:
     return np.array([[poses[k].x(), poses[k].y()] for k in sorted(poses)])
 
 
-def assert_went_on(b: Backend, clean: Backend, bad_index: int, atol: float = 1e-6) -> None:
-    """The bad loop closure is isolated, every other decision and the estimate are as without it."""
-    assert b.rejected["solver_error"] == 1, dict(b.rejected)
-    assert b.decisions[bad_index].state is State.REJECTED and not b.in_graph(bad_index)
-    assert len(b.poses()) == len(clean.poses())
-    assert np.all(np.isfinite(positions(b)))
-    others = [d.state for i, d in sorted(b.decisions.items()) if i != bad_index]
-    assert others == [d.state for _, d in sorted(clean.decisions.items())]
-    assert np.allclose(positions(b), positions(clean), atol=atol), np.abs(positions(b) - positions(clean)).max()
-    assert b.faults and any("rolled back" in f for f in b.faults) and any("isolated" in f for f in b.faults)
-
-
 def bad_index_of(b: Backend, bad: Edge) -> int:
     return next(i for i, lc in b.loop_closures.items() if lc.edge is bad)
 
 
+def converged_on_its_graph(b: Backend, share: float = 1e-5) -> bool:
+    """Levenberg-Marquardt over the back-end's own factors, from its estimate, lowers the objective
+    by less than ``share`` of it: the estimate is the batch optimum of the graph it holds, to the
+    final passes' tolerance (final_error_tolerance 1e-6 per pass)."""
+    factors = gtsam.NonlinearFactorGraph()
+    by_slot = b._factors_by_slot()
+    for slot in sorted(by_slot):
+        factors.add(by_slot[slot])
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    polished = gtsam.LevenbergMarquardtOptimizer(factors, b.estimate(), params).optimize()
+    here = factors.error(b.estimate())
+    return here - factors.error(polished) <= share * max(here, 1.0)
+
+
 # ------------------------------------------------------------------ indeterminate system
 @pytest.mark.parametrize("mode", ["gauss", "sc"])
-def test_indeterminate_loop_closure_is_rolled_back_and_isolated(mode):
+def test_a_loop_closure_cholesky_calls_indeterminate_goes_in_solved_by_qr(mode):
+    """NEAR_SINGULAR is positive definite and the graph with it well posed, but GTSAM's Cholesky
+    calls the update indeterminate (R's last two diagonal entries differ by more than 2^12): the
+    update is rolled back and solved in batch by QR. The loop closure is not lost (issue 20; it was
+    isolated before), the estimate is the batch optimum of the graph with it."""
     bad = Edge(0, 12, gtsam.Pose2(5.0, 5.0, 0.0), NEAR_SINGULAR, EdgeKind.LOOP_CLOSURE, 13.0)
-    # without the fault handling this update raises gtsam's IndeterminantLinearSystemException
+    # an incremental update by Cholesky raises gtsam's IndeterminantLinearSystemException
     probe = Backend(make_mode(mode, 2), BackendSettings(dim=2, update_every=5))
     for e in stream()[:14]:
         probe.submit(e)
@@ -99,8 +115,11 @@ def test_indeterminate_loop_closure_is_rolled_back_and_isolated(mode):
                             probe.mode.select([probe.loop_closures[max(probe.loop_closures)]], None), [])
 
     b = run(stream(bad), mode)
-    assert_went_on(b, run(stream(), mode), bad_index_of(b, bad), atol=1e-4)
-    assert any("Indeterminate" in f for f in b.faults)
+    index = bad_index_of(b, bad)
+    assert b.rejected["solver_error"] == 0 and index not in b._isolated and b.in_graph(index)
+    assert any("solved in batch" in f and "Indeterminate" in f for f in b.faults), b.faults
+    assert len(b.poses()) == 41 and np.all(np.isfinite(positions(b)))
+    assert converged_on_its_graph(b)
 
 
 def test_every_mode_survives_an_indeterminate_loop_closure():
@@ -110,17 +129,54 @@ def test_every_mode_survives_an_indeterminate_loop_closure():
         assert len(b.poses()) == 41 and np.all(np.isfinite(positions(b))), mode
         assert b.pending() == 0
         index = bad_index_of(b, bad)
-        assert b.decisions[index].state is State.REJECTED, (mode, b.decisions[index])
+        # decided by the mode (gauss keeps it, RRR's tests refuse it), not refused by the solver
+        assert index not in b._isolated and b.decisions[index].state is not State.PENDING, mode
+        assert b.rejected["solver_error"] == 0, (mode, b.faults)
+
+
+def test_odometry_cholesky_calls_indeterminate_keeps_its_information():
+    """Odometry of information diag(1e8, 1e8, 1) (a very precise translation, a vague rotation; CSAIL
+    has such, eigenvalues 4e8 and 44): GTSAM's Cholesky calls the system indeterminate, in an
+    incremental update and in a batch step alike. It goes in with its own information, solved by QR
+    (before issue 20 it was refolded with unit information: another graph, another map)."""
+    edges = []
+    for e in stream():
+        if e.kind is EdgeKind.ODOMETRY and 11 <= e.source < 14:
+            e = Edge(e.source, e.target, e.measurement, np.diag([1e8, 1e8, 1.0]), e.kind, e.stamp)
+        edges.append(e)
+    b = run(edges)
+    assert b.rejected["solver_error"] == 0, b.faults
+    assert any("solved in batch" in f for f in b.faults), b.faults
+    assert len(b.poses()) == 41 and converged_on_its_graph(b)
+    assert b.isam.params().getFactorization() == "CHOLESKY"  # the final passes' batch steps went back to it
+
+
+class BadOdometryBackend(Backend):
+    """A Backend whose odometry creating keyframe ``bad`` carries a NaN factor with its own
+    information, not with the unit information of the fallback: it fails however it is solved."""
+
+    bad = 1000
+
+    def _odometry_graph(self, odometry, fallback=False):
+        graph, values, keyframes = super()._odometry_graph(odometry, fallback)
+        if not fallback and any(e.target == self.bad for e in odometry):
+            def error(this, v, jacobians):
+                if jacobians is not None:
+                    jacobians[0] = np.eye(3)
+                return np.array([math.nan, 0.0, 0.0])
+
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), [pose_key(self.bad)], error))
+        return graph, values, keyframes
 
 
 def test_failing_odometry_is_folded_with_unit_information():
-    """Odometry of information 1e8 on a lone keyframe makes iSAM2's system indeterminate: the group
-    is rolled back and refolded with unit information, and the next groups go on."""
+    """Odometry that fails with its own information (incrementally and in batch) is rolled back and
+    refolded with unit information, and the next groups go on."""
     edges = stream()
-    b = Backend(make_mode("gauss", 2), BackendSettings(dim=2, update_every=5))
+    b = BadOdometryBackend(make_mode("gauss", 2), BackendSettings(dim=2, update_every=5))
     b.run(edges[:14])
     newest = b.newest_keyframe
-    odo = Edge(newest, 1000, gtsam.Pose2(1.0, 0.0, 0.0), np.eye(3) * 1e8, EdgeKind.ODOMETRY, 100.0)
+    odo = Edge(newest, 1000, gtsam.Pose2(1.0, 0.0, 0.0), INFO, EdgeKind.ODOMETRY, 100.0)
     b.submit(odo)
     reports = b.flush()
     assert b.rejected["solver_error"] == 1
@@ -130,6 +186,55 @@ def test_failing_odometry_is_folded_with_unit_information():
     b.flush()
     assert b.poses()[1000].between(b.poses()[1001]).x() == pytest.approx(1.0, abs=1e-3)
     assert b.rejected["solver_error"] == 1  # the next group went in without a fault
+
+
+# ------------------------------------------------------------------ no keyframe lost (issue 20)
+POISONED = pose_key(12)
+
+
+class CholeskyFailsAt12(gtsam.ISAM2):
+    """An iSAM2 whose Cholesky updates raise GTSAM's indeterminate-system error whenever their new
+    factors touch keyframe 12 (a QR iSAM2 does not): how CSAIL + 1000 outliers failed, incrementally,
+    in the rollback's batch step and with unit-information odometry alike."""
+
+    def __init__(self, params: gtsam.ISAM2Params) -> None:
+        super().__init__(params)
+        self._cholesky = params.getFactorization() == "CHOLESKY"
+
+    def update(self, *args):
+        if args and self._cholesky and POISONED in set(args[0].keyVector()):
+            raise RuntimeError("Indeterminate linear system detected while working near variable x12 (this test)")
+        return super().update(*args)
+
+
+@pytest.mark.parametrize("mode", sorted(MODES))
+def test_every_keyframe_created_stays_in_the_estimate(mode, monkeypatch):
+    """Issue 20: the group creating keyframe 12 fails by Cholesky however it is folded. Before, its
+    keyframes were left out of the graph and every later group failed for want of its source: the
+    map stopped at keyframe 10 (CSAIL + 1000 outliers, SC: 121 poses of 1045, no error but the
+    log). Now it is solved by QR and every keyframe is in poses(), after every update."""
+    def new_isam(threshold, skip, factorization="CHOLESKY"):
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(threshold)
+        params.relinearizeSkip = skip
+        params.setFactorization(factorization)
+        return CholeskyFailsAt12(params)
+
+    monkeypatch.setattr(passes, "new_isam", new_isam)
+    monkeypatch.setattr(graph_module, "new_isam", new_isam)
+    b = Backend(make_mode(mode, 2), BackendSettings(dim=2, update_every=5))
+    for e in stream():
+        b.submit(e)
+        while b.step() is not None:
+            folded = {k for k, n in b.keyframe_ordinal.items() if n <= 5 * b._next_group}
+            assert folded <= set(b.poses()), sorted(folded - set(b.poses()))
+    b.flush()
+    assert sorted(b.poses()) == sorted(b.keyframe_ordinal) and len(b.poses()) == 41
+    assert np.all(np.isfinite(positions(b))) and b.pending() == 0
+    assert any("Indeterminate" in f and "(this test)" in f for f in b.faults), b.faults
+    assert b.rejected["solver_error"] == 0 and not b._isolated, b.faults
+    clean = run(stream(), mode)
+    assert np.allclose(positions(b), positions(clean), atol=1e-3), np.abs(positions(b) - positions(clean)).max()
 
 
 # ------------------------------------------------------------------ faulty factors
@@ -174,8 +279,9 @@ class FaultyMode(GaussMode):
 
 @pytest.mark.parametrize("kind", ["nan", "raise", "jump"])
 def test_faulty_factor_is_rolled_back_and_isolated(kind):
-    """NaN error (iSAM2 raises), an exception from inside GTSAM's update (the callback raises), and
-    an ill-conditioned update (finite, no exception, but the estimate leaves MAX_ESTIMATE)."""
+    """NaN error (iSAM2 raises: indeterminate, by QR and Levenberg-Marquardt too), an exception from
+    inside GTSAM's update (the callback raises), and an ill-conditioned update (finite, no
+    exception, but the estimate leaves MAX_ESTIMATE)."""
     edges = stream()
     clean = run(edges, backend=Backend(FaultyMode(kind, bad=-1), BackendSettings(dim=2, update_every=5)))
     b = run(edges, backend=Backend(FaultyMode(kind, bad=1), BackendSettings(dim=2, update_every=5)))
@@ -209,12 +315,11 @@ def test_rollback_keeps_removals_working():
 
 def test_live_fold_reports_the_fault_and_goes_on():
     """Through LiveGraph (what the node runs): the fault comes back in the update report."""
-    bad = Edge(0, 12, gtsam.Pose2(5.0, 5.0, 0.0), NEAR_SINGULAR, EdgeKind.LOOP_CLOSURE, 13.0)
     clock = [0.0]
-    live = LiveGraph(Backend(make_mode("gauss", 2), BackendSettings(dim=2, update_every=5)),
+    live = LiveGraph(Backend(FaultyMode("nan", bad=1), BackendSettings(dim=2, update_every=5)),
                      LiveSettings(reorder_window=0.0, flush_timeout=1.0), clock=lambda: clock[0])
     errors = []
-    for e in stream(bad):
+    for e in stream():
         live.offer(e, clock[0])
         while (result := live.fold(clock[0])).action:
             assert result.error is None
