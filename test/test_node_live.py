@@ -267,3 +267,26 @@ def test_sigterm_is_a_clean_exit(tmp_path):
         ros.close()
     rc = node.stop(signal.SIGTERM)
     assert rc == 0 and "Traceback" not in node.log(), node.log()
+
+
+def test_a_lost_odometry_message_does_not_end_the_map(tmp_path):
+    """One odometry message of the grid world never sent (a sample DDS lost): the node holds what
+    continues from it, bridges the gap after hold_timeout with one odometry_gap warning, and the path
+    has every keyframe; nothing is refused."""
+    from robust_backend.edges import EdgeKind
+
+    stream = robot_stream(synthetic.generate("synthetic_grid"))
+    messages = H.stream_messages(stream)
+    odometry = [i for i, (is_lc, _) in enumerate(messages) if not is_lc]
+    lost = odometry[len(odometry) // 2]
+    lost_edge = [e for e in stream.edges if e.kind is EdgeKind.ODOMETRY][len(odometry) // 2]
+    del messages[lost]
+    run = H.run_live(stream, "gauss", tmp_path, messages=messages, params={"hold_timeout": 2.0}, timeout=120.0)
+    assert run.finished, run.log[-3000:]
+    d = run.recording.diagnostics
+    assert d["odometry_gaps"] == "1" and d["keyframes"] == str(len(run.order))
+    assert len(run.recording.paths[-1][1].poses) == len(run.order)
+    assert not [k for k, v in d.items() if k.startswith("rejected_edges.") and v != "0"], d
+    gap = [line for line in run.log.splitlines() if "odometry_gap" in line]
+    assert len(gap) == 1 and f"keyframe {lost_edge.source}" in gap[0] and "WARN" in gap[0], gap
+    assert run.returncode == 0 and "ERROR" not in run.log

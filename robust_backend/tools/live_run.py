@@ -36,9 +36,33 @@ CONFIG = _config()
 _domains = itertools.count()
 
 
+_held_domains: List[Any] = []  # lock files of the domains this process took (held until it exits)
+
+
 def private_domain() -> int:
-    """A ROS_DOMAIN_ID unlikely to clash with other test runs on this machine (0..232 are valid)."""
-    return 20 + (os.getpid() * 7 + next(_domains)) % 200
+    """A ROS_DOMAIN_ID no other process on this machine took through this function (0..232 are
+    valid): each is claimed with an exclusive lock on a file in the temporary directory, held until
+    the process exits, so two concurrent runs never hear each other's edges (a soak beside a test
+    run once received Manhattan's 3500 odometry edges twice). Falls back to a pid-derived id."""
+    import fcntl
+
+    first = (os.getpid() * 7 + next(_domains)) % 200
+    folder = Path(tempfile.gettempdir()) / "robust_backend_domains"
+    try:
+        folder.mkdir(exist_ok=True)
+        for offset in range(200):
+            domain = 20 + (first + offset) % 200
+            fh = open(folder / f"{domain}.lock", "w")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                continue
+            _held_domains.append(fh)
+            return domain
+    except OSError:
+        pass
+    return 20 + first
 
 
 def ros_env(domain: int) -> Dict[str, str]:
