@@ -714,11 +714,12 @@ class Backend:
 
     def _attempt(self, graph, values, selection: Selection, touched: List[int], what: str) -> List[int]:
         """:meth:`_transaction`, and when it fails (rolled back) the same update once more in batch:
-        a fresh iSAM2 over every factor, damped where Gauss-Newton fails (passes.robust_fresh_isam).
-        An incremental update can meet an indeterminate system that a batch step over the same
-        factors does not (iSAM2's stale linearisation points and constrained ordering: CSAIL's
-        odometry of information 4e8 at keyframes 91-100). A fault line when the batch retry was
-        needed; raises the incremental error when it failed too."""
+        a fresh iSAM2 over every factor, by QR or damped where Cholesky fails there too
+        (passes.robust_fresh_isam). GTSAM's Cholesky calls well-posed systems indeterminate, by a
+        test on R's diagonal that depends on the elimination order (CSAIL's odometry of
+        information eigenvalues 4e8 and 44 at keyframes 91-100: incrementally, and in a batch step
+        by Cholesky too; SC's and DCS's graphs with outliers there, often). A fault line when the
+        batch retry was needed; raises the incremental error when it failed too."""
         try:
             return self._transaction(graph, values, selection, touched)
         except Exception as err:
@@ -779,8 +780,12 @@ class Backend:
 
     def _rollback(self, tx: _Transaction) -> None:
         """A new iSAM2 from the factors in the graph before the failed update (those it removed put
-        back, those it added dropped) and the last good estimate; factor slots are renumbered.
-        After a batch retry the iSAM2 before it is put back as it was."""
+        back, those it added dropped) and the last good estimate; factor slots are renumbered. The
+        rebuild falls back to QR and Levenberg-Marquardt (:meth:`_rebuild`): when it was a plain
+        Cholesky step it could raise itself and leave the failed iSAM2 in place, holding the
+        group's factors but not its keyframes' values (CSAIL + 1000 outliers, DCS and MM: every
+        later update failed, then the flush's objective() raised). After a batch retry the iSAM2
+        before it is put back as it was."""
         if tx.isam is not None:
             self.isam, self._theta_ref = tx.isam
             self._estimate, self._lc_factor_indices = tx.estimate, dict(tx.lc_factor_indices)

@@ -70,6 +70,51 @@ def test_gauss_reaches_batch_optimum_in_either_direction(backwards):
     assert len(b.decisions) == 81
 
 
+class Overshooting(Backend):
+    """A Backend whose first final pass is made from a scrambled estimate (every heading off by up
+    to 0.6 rad): a Gauss-Newton step that lands worse than where it started, as undamped
+    Gauss-Newton does far from the optimum."""
+
+    shots = 1
+    _in_passes = False
+
+    def _converge(self, interrupted=None):
+        self._in_passes = True
+        try:
+            return super()._converge(interrupted)
+        finally:
+            self._in_passes = False
+
+    def _rebuild(self, factors, estimate, lc_factor_indices, cholesky_only=False):
+        if self._in_passes and self.shots:
+            self.shots -= 1
+            rng = np.random.default_rng(3)
+            scrambled = gtsam.Values(estimate)
+            for k in self.keyframe_ordinal:
+                key = gtsam.symbol("x", k)
+                if k and scrambled.exists(key):
+                    scrambled.update(key, scrambled.atPose2(key).compose(gtsam.Pose2(0, 0, rng.uniform(-0.6, 0.6))))
+            estimate = scrambled
+        return super()._rebuild(factors, estimate, lc_factor_indices, cholesky_only)
+
+
+def test_a_final_pass_that_raises_the_objective_is_redone_by_levenberg_marquardt(caplog):
+    """Issue 20.6: a final pass whose objective is higher than before it is undone and replaced by
+    Levenberg-Marquardt from where it started (then the passes go on): the batch optimum all the
+    same, where the plain passes would have kept the worse step and crept back from it."""
+    edges, truth = square_world()
+    plain = backend()
+    plain.run(edges)
+    b = Overshooting(make_mode("gauss", 2), BackendSettings(dim=2, update_every=5))
+    with caplog.at_level("INFO", logger="robust_backend.graph"):
+        b.run(edges)
+    assert b.shots == 0 and any("raised the objective" in r.getMessage() for r in caplog.records)
+    assert not b.faults
+    assert b.objective() == pytest.approx(plain.objective(), rel=1e-6)
+    poses, best = b.poses(), plain.poses()
+    assert max(math.hypot(poses[k].x() - best[k].x(), poses[k].y() - best[k].y()) for k in best) < 1e-3
+
+
 def test_grouping_is_deterministic_whatever_the_driving():
     """Stepping after every edge (live) or only at the end (flush) folds the same groups."""
     edges, _ = square_world()
