@@ -23,7 +23,7 @@ from .base import Decision, LoopClosure, RobustMode, State, between_factor, pose
 from .residuals import Residuals
 
 DEFAULTS: Dict[str, Any] = {"dcs.phi": 1.0, "dcs.threshold": 0.5}
-#: The README's parameter table (parameters.py reads it).
+#: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
     "dcs.phi": "DCS kernel parameter Phi",
     "dcs.threshold": "DCS: a loop closure is accepted iff its scale >= this",

@@ -1,38 +1,20 @@
 """`mm`: Max-Mixtures (Olson & Agarwal, RSS 2012), as Agarwal's g2o implementation.
 
-Each loop closure is a two-component max-mixture with the same mean z:
+Each loop closure is a two-component max-mixture with the same mean z: the inlier N(z, Sigma),
+weight 1, and a null component with information ``scale * Omega`` (``mm.scale``), weight
+``mm.weight``. The component of maximum likelihood at the current estimate is used, with the
+normalisation constants (as ``EdgeSE2Mixture::getNegLogProb``): the inlier iff
+``chi2 (1 - scale) <= -2 log w - d log(scale)`` (d = 3 in SE(2), 6 in SE(3); ties go to the inlier;
+defaults, SE(2): chi2 <= 92.1). Weight 1 when the inlier is selected, 0 otherwise; accepted iff
+the inlier is selected.
 
-* inlier:  N(z, Sigma), weight 1;
-* null:    N(z, Sigma / scale) (information ``scale * Omega``, ``mm.scale``), weight ``mm.weight``.
+Each loop closure is a *native* ``BetweenFactor`` with the selected component's noise model (no
+Python in the solver). After every iSAM2 update, and each final relinearisation, the Backend calls
+:meth:`refresh`, which re-selects at the new estimate; the factors whose component flipped are
+swapped, as g2o's max-mixture edge re-selects in every ``computeError``. A new loop closure enters
+with the null component and is first selected at the first estimate holding both its keyframes.
 
-The component of maximum likelihood at the current estimate is used, with the normalisation
-constants (as ``EdgeSE2Mixture::getNegLogProb``): ``-log w_k + 0.5 log det Sigma_k + 0.5 chi2_k``.
-The common ``0.5 log det Sigma`` cancels and ``log det(Sigma / scale) = log det Sigma - d log scale``
-in d = 3 (SE(2)) or 6 (SE(3)) dimensions, so the inlier is chosen iff
-
-    0.5 chi2 <= -log w - 0.5 d log(scale) + 0.5 scale chi2
-    <=>  chi2 (1 - scale) <= -2 log w - d log(scale)        (ties go to the inlier)
-
-with ``chi2 = r^T Omega r`` the inlier's squared Mahalanobis error (defaults, SE(2): chi2 <= 92.1).
-Weight 1 when the inlier is selected, 0 otherwise; accepted iff the inlier is selected.
-
-**How the selection follows the estimate.** Each loop closure is a *native* GTSAM
-``BetweenFactor`` whose noise model is the selected component's (full speed, no Python in the
-solver). After every iSAM2 update the Backend calls :meth:`refresh`: it re-evaluates the
-selection of every loop closure in the graph at the new estimate (vectorised, see
-``residuals.py``) and returns those whose component flipped; the Backend removes their factors
-and re-adds them through :meth:`factors` (now with the other noise model) and repeats, up to
-``BackendSettings.max_refresh_rounds`` rounds, until no selection flips. Between updates the
-graph therefore always holds the maximum-likelihood component at the estimate it was last
-solved for, as g2o's max-mixture edge re-selects in every ``computeError``; :meth:`decide`
-evaluates the selection at the current estimate. The same refresh follows each of the Backend's
-final full relinearisations at flush (``BackendSettings.final_relinearizations``).
-
-A new loop closure enters with the *null* component: its keyframe is new, so there is no
-estimate to select at yet, and the null component (information ``scale * Omega``) barely moves
-the solution. Its first real selection is made at the first estimate that contains both its
-keyframes (the next refresh), i.e. at the odometry-based guess as the batch implementation
-selects at its initial guess.
+The derivation of the rule and the refresh in detail: docs/modes.md, "mm: the model in code".
 """
 from __future__ import annotations
 
@@ -47,7 +29,7 @@ from .base import Decision, LoopClosure, RobustMode, State, between_factor, gaus
 from .residuals import Residuals
 
 DEFAULTS: Dict[str, Any] = {"mm.weight": 0.01, "mm.scale": 1e-12}
-#: The README's parameter table (parameters.py reads it).
+#: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
     "mm.weight": "MM weight of the null (outlier) component (paper: 0.01)",
     "mm.scale": "MM information scale of the null component (paper: 1e-12)",

@@ -1,64 +1,32 @@
 """`rrr`: Realizing, Reversing, Recovering (Latif, Cadena & Neira, RSS 2012 / IJRR 2013), incremental.
 
 RRR never touches the solver's cost function: it decides which loop closures go into the graph.
-Loop closures are grouped into clusters as they arrive; a cluster is tested once it is closed:
+Loop closures are grouped into clusters as they arrive (a window of ``10 s * odometry_rate /
+place_recognition_rate`` keyframes, RRR's ``clusteringThreshold``; rate 0: every loop closure its
+own cluster); a cluster is tested once it is closed:
 
-* **intra-cluster**: odometry + the cluster alone, solved from odometry (batch Gauss-Newton, a few
-  iterations, as RRR does). The whole cluster is rejected when the total chi2 exceeds its bound;
-  otherwise its single links whose own chi2 exceeds the per-link bound are dropped for good. The
-  odometry between the poses the links touch (and one pose every ``COMPOSED_SEGMENT`` keyframes)
-  is composed into one edge each (covariance propagated to first order; ``rrr.intra_odometry``,
-  see :meth:`.rrr_chain.OdometryChain.intra_solve`): the same problem with the other poses marginalised out,
-  solved over a tenth of the span, and solved in full where the chain has to bend too far for
-  that linearisation.
-* **inter-cluster**: the surviving links, jointly with the accepted clusters (``rrr.joint_test``):
-  ``sum`` is RRR's pair of tests (the summed chi2 of all links in the solve, and the chi2 of the
-  whole solved graph, each under its bound); ``rrr`` (default) adds RRR's candidate condition (in
-  RRR a cluster enters the joint test only with a link within the per-link bound; here that is
-  checked in the joint solve itself, since a small candidate tested alone against a large
-  accepted set would otherwise pass on the accepted links' slack: Bicocca 0.025, one link at
-  chi2 188, 17.4 m RMSE with ``sum``, 1.18 m with ``rrr``); ``candidates`` / ``each`` also bound
-  each candidate's / every cluster's own sum (stricter than RRR). When the test fails the
-  cluster with the worst consistency index (its chi2 over its bound) is dropped and the rest
-  tested again. The worst may be an already accepted cluster (it is then revoked, "reversing",
-  and its factors leave iSAM2 through factor removal); rejected clusters are tested again once
-  the accepted set has changed and the live estimate has moved towards them ("recovering").
-* two options that are not RRR's, for fewer joint solves (on City10000 they are half of RRR's
-  time, README "Speed of the modes"): ``rrr.joint_drop`` = ``incompatible`` drops every candidate
-  without a link within the per-link bound at once where RRR drops one cluster per failed solve;
-  ``rrr.joint_every`` = N joint-tests every N-th update, so fewer and larger groups (up to N times
-  ``rrr.max_clusters_per_update`` candidates; the solves per update stay bounded).
-* an option that is not RRR's, for clusters that true and false links share: ``rrr.intra_drops``
-  = N > 0 lets a failed intra test drop its worst link (largest chi2 in the failed solve) and test
-  the rest again, up to N times, where RRR rejects the whole cluster (so an intra test costs up to
-  N + 1 solves). With a window, many random outliers merge into the clusters of the true links:
-  Ring + 1000 random (window 10, drops 200) 4.3-4.5 m on two draws where RRR ends at 95-143 m,
-  but 55-108 m on others: erratic, off by default (README "Offline evaluation").
-* the intra tests of a batch (one update's; with ``rrr.joint_every`` > 1 those of all updates
-  since the last joint test, which is the first to need their verdicts) are split with a worker
-  process (:mod:`.rrr_worker`, ``rrr.intra_worker``): the same verdicts, on both cores.
+* **intra-cluster**: odometry + the cluster alone, solved from odometry (over composed odometry,
+  :meth:`.rrr_chain.OdometryChain.intra_solve`); the cluster is rejected when its total chi2
+  exceeds its bound, else its links over the per-link bound are dropped for good;
+* **inter-cluster**: the surviving links jointly with the accepted clusters (``rrr.joint_test``:
+  ``rrr``, the default, is RRR's pair of tests plus its candidate condition; ``sum``,
+  ``candidates``, ``each``); when it fails the cluster with the worst consistency index is dropped
+  and the rest tested again. That may revoke an accepted cluster ("reversing"); rejected clusters
+  are tested again once the estimate has moved towards them ("recovering").
 
-Bounded work per update (the stream never waits for a backlog): at most
-``rrr.max_clusters_per_update`` intra-cluster tests (one Gauss-Newton solve of
-``rrr.intra_iterations`` iterations over the cluster's odometry span each) and at most
-``rrr.max_solves_per_update`` joint solves (``rrr.joint_iterations`` iterations each) over only
-the part of the graph the candidates can influence (see :func:`components`), started from the live
-iSAM2 estimate; candidates over the budget wait for the next update, re-tests of rejected clusters
-only fill what is left of it. Clusters still open when the stream ends, and any backlog, are
-tested by :meth:`RRRMode.finish`, which the graph calls at flush until it returns an empty
-selection. Its rounds are bounded the same way (at most ``rrr.max_clusters_per_update`` intra tests
-and ``rrr.max_solves_per_update`` joint solves per slice): a finish round is what one unbounded
-pass over the backlog decides (every closed cluster intra-tested, then one joint test of all
-candidates and due re-tests, from the estimate at the round's start), cut into slices; each
-finish call runs one slice and returns what it changed, flagged ``Selection.more`` so that the
-graph calls again (also after a slice that changed nothing, e.g. intra tests that pass).
+Options that are not RRR's: ``rrr.joint_drop`` and ``rrr.joint_every`` (fewer joint solves),
+``rrr.intra_drops`` (a failed intra test drops its worst link and tests the rest again);
+``rrr.intra_worker`` runs half of a batch of intra tests in :mod:`.rrr_worker` (same verdicts).
+The work per update is bounded (``rrr.max_clusters_per_update`` intra tests,
+``rrr.max_solves_per_update`` joint solves over only the part of the graph the candidates can
+influence, :func:`components`, from the live estimate), so the stream never waits for a backlog.
+Clusters still open at the end of a stream, and any backlog, are tested by :meth:`RRRMode.finish`
+in finish rounds (what one unbounded pass over the backlog decides) cut into slices bounded the
+same way; the graph calls it at flush while it returns ``Selection.more``. Chi2 conventions follow
+the RRR code (github.com/ylatif/rrr, 2012): ``r^T Omega r``, ``d - 1`` degrees of freedom per
+link, ``d * n - 1`` per set of n edges, a cluster's total over all odometry edges plus its links.
 
-Conventions taken from the RRR code (github.com/ylatif/rrr, 2012): chi2 values are ``r^T Omega r``
-(twice GTSAM's factor error); a single link is tested with ``d - 1`` degrees of freedom and a set
-of ``n`` edges with ``d * n - 1`` (``d`` = 3 in SE(2), 6 in SE(3)); a cluster's total is the chi2 of
-all odometry edges plus its links. The cluster window is ``10 s * odometry_rate /
-place_recognition_rate`` keyframes (RRR's ``clusteringThreshold``; rate 0 -> every loop closure is
-its own cluster).
+The tests in full, why each option exists and what they measured: docs/rrr.md.
 """
 from __future__ import annotations
 
@@ -114,7 +82,7 @@ DEFAULTS: Dict[str, Any] = {
 #: thousands of keyframes each).
 WORKER_MIN_SPAN = 2000
 
-#: The README's parameter table (parameters.py reads it).
+#: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
     "rrr.cluster_window": "RRR cluster window in keyframes (< 0: 10 s * odometry_rate / place_recognition_rate)",
     "rrr.odometry_rate": "RRR: odometry rate in Hz (paper Table II; 0 = every loop closure its own cluster)",

@@ -1,51 +1,18 @@
 """`sc`: Switchable Constraints (Sünderhauf & Protzel, IROS 2012), as in Vertigo.
 
 Every loop closure i -> j gets a switch variable ``s`` (key ``aux_key(lc.index)``, a GTSAM
-``double``: ``Values.insert(key, float)`` / ``atDouble``, tangent dimension 1) and two factors:
-
-* the switched loop closure, a ``gtsam.CustomFactor`` on (x_i, x_j, s) with the loop closure's
-  own Gaussian noise model: ``e = psi(s) * r``, ``r = z.localCoordinates(x_i.between(x_j))``
-  (GTSAM's BetweenFactor error, i.e. ``Logmap(z^-1 x_i^-1 x_j)``); whitening is linear, so the
-  whitened error is ``psi(s)`` times the whitened between error;
-* the switch prior, a native ``PriorFactorDouble`` (mean 1, std ``sc.xi``).
-
-Switch functions (``sc.switch_function``):
-
-* ``linear`` (default, the paper's): ``psi(s) = clamp(s, 0, 1)``, switch initial value and prior
-  mean 1. **Holding the switch to [0, 1].** Vertigo clamps the *stored* value after every step
-  (g2o ``oplusImpl`` / GTSAM ``retract``) and always reports the linear function's derivative (1).
-  A Python value type with a clamping retract is impossible here, and iSAM2's linearisation
-  point cannot be edited, so the clamp is applied where the value is *used*: the factor evaluates
-  at ``clamp(s, 0, 1)`` and, like Vertigo, differentiates the linear function
-  (``de/ds = r``, "straight-through"). So a switch that a Gauss-Newton step overshoots below 0
-  switches its loop closure fully off (no pull on the poses) yet keeps a gradient that lets the
-  prior bring it back; one overshot above 1 never amplifies its loop closure beyond its own
-  information. With the exact derivative of the clamp (0 outside [0, 1]) a switch overshot below
-  0 would see only its prior and jump straight back to 1 on the next step (an oscillation); the
-  unclamped linear function lets a false loop closure that overshoots to s < 0 act with weight
-  s^2 > 0 again. The raw value can therefore leave [0, 1] transiently; the reported weight is
-  ``clamp(s, 0, 1)``, and every fixed point of the iteration lies inside (0, 1] (at fixed poses the
-  optimum is ``s = 1 / (1 + Xi^2 chi^2)``).
-* ``sigmoid``: ``psi(s) = 1 / (1 + exp(-s))``, s held to [-10, 10] like Vertigo's
-  ``SwitchVariableSigmoid`` (clamped the same way as the linear switch, with
-  ``dpsi/ds = psi (1 - psi)`` at the clamped value); initial value and prior mean 1, as the
-  linear switch (so a loop closure with no error has weight psi(1) = 0.73). Vertigo starts its
-  sigmoid switch at 10, where psi' = 4.5e-5: measured here, such a switch never leaves 10 under
-  iSAM2 (the poses absorb the outliers, RMSE as gauss on the synthetic square of
-  ``test_robust_modes.py``); mean 3 still keeps two of four gross outliers, mean 2 or 1 rejects all.
-
-Jacobians (derived, and checked against central differences in ``test/test_robust_jacobians.py``)::
-
-    b = between(x_i, x_j)      db/dx_i = Hb1 = -Ad(b^-1),  db/dx_j = Hb2 = I     (GTSAM)
-    r = Local(z, b)            dr/db   = Hl  = Jr^-1(r)                          (GTSAM)
-    e = psi(s) r               de/dx_i = psi(s) Hl Hb1,  de/dx_j = psi(s) Hl Hb2,  de/ds = psi'(s) r
-
-(Vertigo's GTSAM factor sets ``H3 = error`` *after* scaling the error by s, i.e. ``s r`` instead
-of ``r``: that is the chain-rule mistake avoided here.)
+``double``) and two factors: the switched loop closure ``e = psi(s) * r``, a ``gtsam.CustomFactor``
+on (x_i, x_j, s) with the loop closure's own noise model (``r`` = GTSAM's BetweenFactor error), and
+a native switch prior ``PriorFactorDouble`` (mean 1, std ``sc.xi``). ``sc.switch_function``:
+``linear`` (the paper's, ``psi(s) = clamp(s, 0, 1)``: clamped where the value is used and, like
+Vertigo, differentiated as the linear function) or ``sigmoid``.
 
 Decision: weight = ``psi(clamp(s))`` in [0, 1]; accepted iff weight >= ``sc.threshold``. The
 switches move with the estimate, so ``decisions_follow_estimate``. Only the switched factor is
 Python; odometry and the switch priors are native.
+
+Why the clamp sits where it does, the sigmoid's start value (measured) and the Jacobians (checked
+in ``test/test_robust_jacobians.py``): docs/modes.md, "sc: the model in code".
 """
 from __future__ import annotations
 
@@ -59,7 +26,7 @@ from . import params as P
 from .base import Decision, LoopClosure, RobustMode, State, aux_key, pose_key
 
 DEFAULTS: Dict[str, Any] = {"sc.xi": 1.0, "sc.threshold": 0.5, "sc.switch_function": "linear"}
-#: The README's parameter table (parameters.py reads it).
+#: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
     "sc.xi": "SC switch prior sigma Xi (paper: 1)",
     "sc.threshold": "SC: a loop closure is accepted iff its switch weight >= this",
