@@ -12,12 +12,16 @@ import os
 import subprocess
 import sys
 from multiprocessing.connection import Connection, Pipe
-from typing import Tuple
+from typing import Dict, Tuple
 
 # Ctrl-C in a terminal reaches the whole process group: the child ignores it and ends at EOF, when
 # its parent has gone (no second traceback)
 _PROGRAM = ("import signal, sys, importlib; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "importlib.import_module(sys.argv[1]).main(int(sys.argv[2]))")
+
+
+#: The children started by :func:`spawn` and not stopped yet, by pid (for :func:`kill_all`).
+_running: Dict[int, subprocess.Popen] = {}
 
 
 class ChildFailed(RuntimeError):
@@ -39,6 +43,7 @@ def spawn(module: str) -> Tuple[Connection, subprocess.Popen]:
         raise ChildFailed(f"cannot start {module}: {err}") from err
     finally:
         theirs.close()
+    _running[process.pid] = process
     return mine, process
 
 
@@ -52,6 +57,23 @@ def stop(conn: Connection, process: subprocess.Popen, kill: bool = False) -> Non
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
+    if _running.get(process.pid) is process:
+        del _running[process.pid]
+
+
+def kill_all() -> int:
+    """SIGKILL every child still running, without waiting (any thread; the node's shutdown: a child
+    busy in a batch or a restart would only see EOF when it is done, up to a minute). Their handles
+    stay valid: a later :func:`stop` reaps them at once. How many were killed."""
+    killed = 0
+    for process in list(_running.values()):  # a copy: the worker thread may spawn or stop meanwhile
+        if process.poll() is None:
+            try:
+                process.kill()
+                killed += 1
+            except OSError:  # gone meanwhile
+                pass
+    return killed
 
 
 def send(conn: Connection, message: tuple) -> None:

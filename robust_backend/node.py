@@ -12,7 +12,9 @@ Threads (see docs/node.md):
 from __future__ import annotations
 
 import collections
+import ctypes
 import os
+import signal
 import sys
 import threading
 import time
@@ -25,6 +27,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
@@ -37,7 +40,7 @@ from msg_adapters.outputs import Status, decision_message, diagnostics_message, 
 from msg_adapters.types import rclpy_types
 
 from . import parameters as P
-from . import persist, snapshot
+from . import child, persist, snapshot
 from .edges import Edge, EdgeKind
 from .graph import Backend
 from .live import FoldResult, LiveGraph, LiveSettings, Refusal
@@ -47,6 +50,10 @@ RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "ho
            "output_dir", "markers.line_width", "persist_period")
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
+PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
+SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
+WORKER_GRACE = 1.0  # s after SIGINT / SIGTERM for the worker to come back before main() leaves it behind
+# (its last write, the destruction and the exit take ~0.1 s more: all of it within 2 s of the signal)
 
 
 class ConfigError(Exception):
@@ -77,6 +84,11 @@ class Inbox:
     def wake(self) -> None:
         with self._ready:
             self._ready.notify_all()
+
+    def unget(self, items: List[Tuple[float, Edge]]) -> None:
+        """Put taken items back in front, in their order (the worker, stopped before handling them)."""
+        with self._ready:
+            self._items.extendleft(reversed(items))
 
     def __len__(self) -> int:
         return len(self._items)
@@ -123,7 +135,13 @@ class BackendNode(Node):
         self._status_time = float("-inf")
         self._dirty = False
         self._last_publish = float("-inf")
+        self._publish_cost = 0.0  # s the last path + markers took to build
         self._stopping = threading.Event()
+        self._flush_noted = self._flush_cut = False  # the running flush was logged / cut by the stop
+        self._diagnostics_gate = threading.Lock()
+        self._diagnostics_stopped = False
+        self._last_doc: Optional[Dict[str, Any]] = None  # the last persisted document (g2o left out)
+        self._last_doc_arrivals: Tuple[Optional[List[Edge]], int] = (None, 0)  # Backend.arrivals then, its length
         self._persist_path = os.path.expanduser(str(self.values.get("persist_path", "")))
         self._persisted_key: Optional[Tuple[int, ...]] = None
         self._last_persist = time.monotonic()
@@ -221,23 +239,99 @@ class BackendNode(Node):
 
     # ----------------------------------------------------------- worker
     def start(self) -> None:
+        if self._persist_path:  # the base of persist_unfinished until the first write (the Backend is quiet now)
+            self._remember(persist.document(self.backend, self.mode_name, dict(self.counters), include_g2o=False),
+                           self.backend.arrivals)
         self.worker.start()
 
-    def stop(self) -> None:
+    def stop(self, deadline: Optional[float] = None) -> bool:
+        """Stop the worker (and with it the periodic persistence) and the diagnostics timer; main()
+        calls it while the rclpy context is still valid, so nothing publishes into a dead context.
+        A flush in progress is cut at its next question (_flush_interrupted), an update runs to its
+        end. True when the worker came back by ``deadline`` (time.monotonic(); None: 10 s from now):
+        then what arrived but was not taken yet is offered and the graph written a last time
+        (persist_path). False: it is still inside an update (see persist_unfinished)."""
         self._stopping.set()
+        with self._diagnostics_gate:  # the diagnostics timer, stopped (timer.cancel() would make a callback
+            self._diagnostics_stopped = True  # already handed to an executor thread raise "timer is canceled")
         self.inbox.wake()
         if self.worker.is_alive():
-            self.worker.join(timeout=10.0)
+            wait = 10.0 if deadline is None else max(0.05, deadline - time.monotonic())
+            self.worker.join(timeout=wait)
+            if self.worker.is_alive():
+                return False
         if self._persist_path:  # on shutdown: what arrived but was not taken yet, then the last write
             with self._lock:
                 for arrival, edge in self.inbox.take(0.0):
                     self.live.offer(edge, arrival)
             self._maybe_persist(force=True)
+        return True
+
+    def persist_unfinished(self) -> Optional[int]:
+        """Shutdown with the worker still inside an update (it holds ``_lock`` and the Backend is
+        half changed): write what is safe to read anyway, the edges the graph accepted. They are
+        what a restart replays (persist.restore; the rest of the document is for people and g2o
+        tools), and ``Backend.arrivals`` only ever grows by appends (the worker's intake), so
+        ``list()``, one step under the GIL, copies a consistent prefix of it. Counters are plain
+        dict copies. Decisions, keyframe counts and the ``.g2o`` beside stay those of the last
+        complete write (the Backend's estimate cannot be read mid-update); edges still in the inbox
+        are not validated and left out. The number of edges written (None: persist_path off, or
+        the write failed)."""
+        if not self._persist_path or self._last_doc is None:
+            return None
+        start = time.monotonic()
+        try:
+            current = self.backend.arrivals
+            edges = list(current)
+            arrivals, written = self._last_doc_arrivals
+            base = self._last_doc
+            if arrivals is current and len(edges) >= written:  # convert only what came since the last write
+                records = base["edges"][:written] + [persist.edge_record(e) for e in edges[written:]]
+            else:
+                records = [persist.edge_record(e) for e in edges]
+            counters = dict(self.counters)
+            doc = {**base, "written": time.time(), "edges": records, "queued_edges": None,
+                   "backend_counters": {k: int(v) for k, v in dict(self.backend.rejected).items()},
+                   "node_counters": {k: int(v) for k, v in counters.items()}, "g2o": "",
+                   "unfinished": f"written at shutdown during an update: edges and counters are current, decisions "
+                                 f"and the .g2o beside are those of the write before ({written} edges)"}
+            persist.write(self._persist_path, doc)  # atomic: a restart sees this file or the one before
+        except Exception as err:  # the last complete write stays
+            self.get_logger().warning(f"cannot persist the graph to {self._persist_path} at shutdown: "
+                                      f"{type(err).__name__}: {err}")
+            return None
+        self.get_logger().debug(f"persisted {len(records)} edges in {time.monotonic() - start:.3f} s (unfinished)")
+        return len(records)
+
+    def _remember(self, doc: Dict[str, Any], arrivals: List[Edge]) -> None:
+        """The document just written (its g2o text dropped) and the arrivals list it was made from."""
+        self._last_doc = {**doc, "g2o": ""}
+        self._last_doc_arrivals = (arrivals, len(doc["edges"]))
+
+    def _flush_interrupted(self) -> bool:
+        """Backend.flush's question between the mode's finish rounds and before every final pass:
+        cut here? Yes when edges are waiting, and when the node stops (a flush takes minutes on
+        a big graph, RRR's finish rounds on Bovisa-04; after a restart from persist_path the next
+        idle flush runs all of it again)."""
+        if self._stopping.is_set():
+            if not self._flush_cut:
+                self._flush_cut = True
+                self.get_logger().info("stopping: the flush in progress (finish rounds / final relinearisations) "
+                                       "is cut short")
+            return True
+        if not self._flush_noted:  # once per flush (tests wait for it to stop a node mid-flush)
+            self._flush_noted = True
+            self.get_logger().debug("flush: finish rounds / final relinearisations running (a new edge or a stop cuts them)")
+        return len(self.inbox) > 0
 
     def _work(self) -> None:
         busy = False
         while not self._stopping.is_set():
             items = self.inbox.take(0.0 if busy else self._sleep_time())
+            if self._stopping.is_set():  # no new update now: stop() offers them (persist_path) without folding
+                self.inbox.unget(items)
+                break
+            self._flush_noted = False
             try:
                 busy = self._cycle(items)
             except Exception as err:  # a bug must not stop the node
@@ -245,12 +339,18 @@ class BackendNode(Node):
                 self._count("internal_error")
                 self.get_logger().error(f"worker: {type(err).__name__}: {err}")
 
+    def _publish_period(self) -> float:
+        """publish_period, or longer when building the outputs is slow (a path of 10000 poses takes
+        ~0.3 s of Python): they take at most 1 / PUBLISH_COST_RATIO of the worker's time, so a
+        backlog folds at the offline speed; the idle flush always publishes."""
+        return max(float(self.values["publish_period"]), PUBLISH_COST_RATIO * self._publish_cost)
+
     def _sleep_time(self) -> float:
         now = time.monotonic()
         with self._lock:
             deadlines = [d for d in (self.live.next_deadline(now),) if d is not None]
         if self._dirty:
-            deadlines.append(self._last_publish + float(self.values["publish_period"]))
+            deadlines.append(self._last_publish + self._publish_period())
         if not deadlines:
             return MAX_SLEEP
         return min(MAX_SLEEP, max(0.0, min(deadlines) - now))
@@ -262,16 +362,20 @@ class BackendNode(Node):
         with self._lock:
             for arrival, edge in items:
                 refusals += self.live.offer(edge, arrival)
-            result = self.live.fold(time.monotonic(), interrupted=lambda: len(self.inbox) > 0)
+            result = self.live.fold(time.monotonic(), interrupted=self._flush_interrupted)
             refusals += result.refusals
-            decisions = self._new_decisions(result)
+            # stopping: no messages (after a flush they take ~0.5 s for 700 decisions and 0.25 s for
+            # a 1500-pose path to build, more than the 2 s shutdown budget has; the last write keeps them)
+            decisions = self._new_decisions(result) if not self._stopping.is_set() else []
             flushed = result.action == "flush"
             self._dirty = self._dirty or bool(result.reports) or bool(result.error)
             outputs = None
-            if self._dirty and (flushed or now - self._last_publish >= float(self.values["publish_period"])):
+            if self._dirty and not self._stopping.is_set() and (
+                    flushed or now - self._last_publish >= self._publish_period()):
                 outputs = self._outputs()
                 self._dirty = False
                 self._last_publish = now
+                self._publish_cost = time.monotonic() - now
             if result.action or (items and now - self._status_time >= STATUS_PERIOD):
                 self._refresh_status(result)
         for r in refusals:
@@ -341,8 +445,10 @@ class BackendNode(Node):
                 with self._stats_lock:
                     counters = dict(self.counters)
                 doc = persist.document(self.backend, self.mode_name, counters)
+                arrivals = self.backend.arrivals
             persist.write(self._persist_path, doc)
             self._persisted_key = key
+            self._remember(doc, arrivals)
         except Exception as err:  # a full disk must not stop the node
             self._count("persist_error")
             self.get_logger().error(f"cannot persist the graph to {self._persist_path}: {type(err).__name__}: {err}")
@@ -386,7 +492,7 @@ class BackendNode(Node):
             self.update_seconds.extend(r.seconds for r in result.reports)
         states = Counter(d.state for d in self.backend.decisions.values())
         status = Status(
-            mode=self.mode_name, dim=self.dim, keyframes=len(self.backend.poses()),
+            mode=self.mode_name, dim=self.dim, keyframes=self.backend.folded_keyframes(),
             loop_closures=len(self.backend.loop_closures), accepted=states[State.ACCEPTED],
             rejected=states[State.REJECTED], pending=states[State.PENDING], updates=self.backend.updates,
             queue_length=self.live.queue_length(), update_seconds=list(self.update_seconds),
@@ -399,12 +505,17 @@ class BackendNode(Node):
 
     # ------------------------------------------------------ diagnostics
     def publish_diagnostics(self) -> None:
-        """Timer callback (and after a flush); never raises."""
-        try:
-            self._publish_diagnostics()
-        except Exception as err:
-            self._count("internal_error")
-            self.get_logger().error(f"diagnostics: {type(err).__name__}: {err}")
+        """Timer callback (and after a flush); never raises. Nothing once stop() began: a timer
+        callback already handed to an executor thread must not publish while the node is destroyed
+        (the lock: stop() waits for one in progress)."""
+        with self._diagnostics_gate:
+            if self._diagnostics_stopped:
+                return
+            try:
+                self._publish_diagnostics()
+            except Exception as err:
+                self._count("internal_error")
+                self.get_logger().error(f"diagnostics: {type(err).__name__}: {err}")
 
     def _publish_diagnostics(self) -> None:
         with self._stats_lock:
@@ -471,34 +582,150 @@ def _describe(edge: Optional[Edge]) -> str:
     return f"{edge.kind.value} edge {edge.source} -> {edge.target} (stamp {edge.stamp:.3f} s)"
 
 
+class _Signals:
+    """SIGINT / SIGTERM for main(), in place of rclpy's handlers.
+
+    rclpy's handlers shut the context down the moment the signal lands, while the worker may still
+    publish (a path after an update, a decision, a log line to /rosout): "publisher's context is
+    invalid" errors; and a flush never heard of the stop (RRR's finish rounds on Bovisa-04 ran on
+    for minutes, the process waiting for them). Here a signal only notes its
+    time; main() then stops the worker and the timers first and shuts the context down last. The
+    handler runs in the main thread between bytecodes, so it never breaks into the executor or
+    into a half-done cleanup as a KeyboardInterrupt would. Until :meth:`arm` (start-up: nothing
+    to stop yet) the first signal raises KeyboardInterrupt, as Python's default does."""
+
+    LATE = 0.6  # s; the longest the handler is taken to have run after the signal (see ``time``)
+
+    def __init__(self) -> None:
+        self.name: Optional[str] = None  # the first signal received
+        # When it may have arrived at the earliest, time.monotonic(): the handler runs when the main
+        # thread next executes bytecode, after its wait in the executor (SPIN_TIMEOUT) and after
+        # the GIL came back (a busy worker, a loaded machine); the budget counts from the last
+        # time the main loop looked (``checked``), at most LATE before the handler.
+        self.time: Optional[float] = None
+        self.checked = time.monotonic()
+        self._armed = False
+        self._previous: Dict[int, Any] = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread (main() called from a test): rclpy's handlers
+                break
+        self.installed = len(self._previous) == 2
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.time is not None:
+            return  # a second Ctrl-C while stopping: the stop is bounded already
+        now = time.monotonic()
+        self.time, self.name = max(self.checked, now - self.LATE), signal.Signals(signum).name
+        if not self._armed:
+            raise KeyboardInterrupt
+
+    def arm(self) -> None:
+        self._armed = True
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Console script: `backend_node --ros-args --params-file config/backend.yaml -p mode:=sc`."""
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    signals = _Signals()
     node: Optional[BackendNode] = None
+    executor: Optional[MultiThreadedExecutor] = None
     code = 0
     try:
+        rclpy.init(args=argv if argv is not None else sys.argv,
+                   signal_handler_options=SignalHandlerOptions.NO if signals.installed else None)
         node = BackendNode()
-        node.start()
         executor = MultiThreadedExecutor(num_threads=3)
         executor.add_node(node)
-        executor.spin()
+        node.start()
+        signals.arm()
+        while signals.time is None and rclpy.ok():  # spin_once with a timeout: the loop sees the signal
+            signals.checked = time.monotonic()
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
     except ConfigError as err:
         rclpy.logging.get_logger(P.NODE_NAME).fatal(f"bad configuration: {err}")
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001
-        # rclpy's SIGINT handler shuts the context down; if that lands while the executor builds its
-        # wait set, spin raises RCLError ("the given context is not valid") instead of
-        # ExternalShutdownException (seen once in 2000+ s under load): a shutdown, not a fault
+        # with rclpy's own handlers off only a context shut down elsewhere gets here (RCLError
+        # "the given context is not valid" from the wait set): a shutdown, not a fault
         if rclpy.ok():
             raise
     finally:
+        signals.arm()  # from here on a signal never raises into the clean-up
         if node is not None:
-            node.stop()
-            node.destroy_node()
+            _shut_down(node, executor, signals, code)
         rclpy.try_shutdown()
+        signals.restore()
+    if argv is None:
+        # The console script ends here, without the interpreter's teardown: 0.3-0.5 s (more under
+        # load) of freeing GTSAM, numpy and rclpy objects, which would push the exit past 2 s of
+        # the signal. Nothing durable is left to it: the last write is fsynced, node and context
+        # are destroyed (the DDS participant leaves now), child processes are killed, and the
+        # output is flushed here. A caller that passes argv (a test) gets the return instead.
+        rclpy.get_default_context().destroy()
+        _exit_now(code)
     return code
+
+
+def _exit_now(code: int) -> None:
+    """os._exit after flushing Python's and C's output buffers (rcutils logs through C stdio)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # closed or broken pipe: nothing more to say
+            pass
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except Exception:
+        pass
+    os._exit(code)
+
+
+def _shut_down(node: BackendNode, executor: Optional[MultiThreadedExecutor], signals: _Signals, code: int) -> None:
+    """Worker and timers first, the ROS entities next, the context last (main()), all within
+    about 2 s of the signal: the worker gets WORKER_GRACE to come back (a flush is cut at its
+    next question, ~0.5 s a pass or round on Manhattan), then the last write, then destruction."""
+    began = signals.time if signals.time is not None else time.monotonic()
+    why = signals.name or "shutdown"
+    log = node.get_logger()
+    if not node.stop(deadline=began + WORKER_GRACE):
+        if signals.time is None:  # an error on its way out of main(): let it, traceback and all
+            log.warning("the worker is still inside an update; the process ends when it does")
+            return
+        # The worker is inside one update or selection: seconds of GTSAM with nothing asked in
+        # between (RRR's joint solves, one big iSAM2 update), which nothing can interrupt. We
+        # leave it behind and end the process without waiting, which is safe: the process's
+        # only durable state is the persist_path file, and every write of it is atomic (a temp
+        # file fsynced, then os.replace), so whatever the worker was doing, that file is the last
+        # complete write or the one persist_unfinished makes now from data the worker does not
+        # change mid-update; everything else the worker holds is in memory and rebuilt by a
+        # restart that replays the persisted edges; its child processes are killed first (they
+        # would only see EOF at the end of their batch or restart, up to a minute); DDS peers see
+        # the node leave as after a crash (its lease expires), and nothing else is shared. What is
+        # lost: that update's result and the edges received but not yet in the graph. What this
+        # cannot bound: one GTSAM call holding the GIL longer than the budget (no Python thread
+        # runs meanwhile; up to 0.5 s measured on Manhattan, 2.3 s for one batch LM solve of
+        # City10000): the exit then comes as soon as that call returns.
+        written = node.persist_unfinished()
+        killed = child.kill_all()
+        saved = f"{written} edges persisted to {node._persist_path}" if written is not None else "nothing persisted"
+        log.warning(f"{why}: the worker is still inside an update after {time.monotonic() - began:.2f} s; exiting "
+                    f"without it ({saved}, {killed} child process(es) killed)")
+        _exit_now(code)
+    if executor is not None:  # no callback is dispatched any more (nothing spins); let running ones end
+        executor.shutdown(timeout_sec=0.0)
+        tracker = getattr(executor, "_work_tracker", None)  # rclpy's shutdown does not wait for it (Jazzy)
+        if tracker is not None:
+            tracker.wait(max(0.1, began + WORKER_GRACE + 0.3 - time.monotonic()))
+    child.kill_all()  # idle ones (RRR's intra-test worker): nothing will ask them anything
+    log.info(f"{why}: stopped in {time.monotonic() - began:.2f} s")
+    node.destroy_node()
 
 
 if __name__ == "__main__":
