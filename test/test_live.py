@@ -275,11 +275,16 @@ def test_an_edge_arriving_cuts_the_final_passes_and_the_next_idle_flush_runs_the
     """The idle flush's final relinearisations (up to a minute on City10000) give way to new
     edges: ``interrupted`` is asked before each pass; cut short, the passes run at the next idle."""
     ds = inject(synthetic.generate("synthetic_ring"), 10, policy="random", seed=3)
-    live, clock = _live("sc", BackendSettings(update_every=10), flush=1.0)
-    for e in robot_stream(ds).edges:
-        live.offer(e, 0.0)
-        while live.fold(0.0).action == "step":
-            pass
+
+    def folded():
+        live, clock = _live("sc", BackendSettings(update_every=10), flush=1.0)
+        for e in robot_stream(ds).edges:
+            live.offer(e, 0.0)
+            while live.fold(0.0).action == "step":
+                pass
+        return live, clock
+
+    live, clock = folded()
     asked = []
     clock.t = 1.0
     result = live.fold(1.0, interrupted=lambda: asked.append(1) or len(asked) > 1)  # one pass, then an edge
@@ -289,8 +294,14 @@ def test_an_edge_arriving_cuts_the_final_passes_and_the_next_idle_flush_runs_the
     assert live.due(1.5) is None and live.due(2.0) == "flush"  # nothing queued, yet the passes are owed
     clock.t = 2.0
     assert live.fold(2.0).action == "flush"
-    assert backend.final_passes > 1 and not backend.unconverged()
+    assert backend.final_passes >= 1 and not backend.unconverged()
     assert live.due(10.0) is None
+    # the cut passes, resumed, end where one uncut flush ends
+    uncut, _ = folded()
+    assert uncut.fold(1.0).action == "flush" and not uncut.backend.unconverged()
+    assert backend.objective() == pytest.approx(uncut.backend.objective(), rel=1e-9)
+    expected = uncut.backend.poses()
+    assert max(np.linalg.norm(p.translation() - expected[k].translation()) for k, p in backend.poses().items()) < 1e-9
 
 
 def test_late_odometry_is_held_until_its_source_exists():
