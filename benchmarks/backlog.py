@@ -8,7 +8,7 @@ at the offline speed. Prints one JSON object per set and mode:
   equal the offline ones.
 
     python benchmarks/backlog.py [--sets bovisa04 manhattan] [--mode rrr] [--outliers 100]
-                                 [--depth 20000] [--drop N] [--timeout 900]
+                                 [--depth 20000] [--drop N] [--windows node|fast] [--timeout 900]
 
 ``--drop N`` leaves out the N-th odometry message (a lost sample): the node must still give every
 later keyframe (the gap bridged, one fault logged).
@@ -42,7 +42,7 @@ def stream_of(name: str, outliers: int, seed: int):
 
 
 def one(name: str, mode: str, outliers: int, seed: int, depth: int, timeout: float, drop: Optional[int],
-        params: Dict[str, Any], workdir: Path) -> Dict[str, Any]:
+        params: Dict[str, Any], workdir: Path, windows: str) -> Dict[str, Any]:
     stream = stream_of(name, outliers, seed)
     started = time.perf_counter()
     dim = stream.edges[0].dim
@@ -52,7 +52,9 @@ def one(name: str, mode: str, outliers: int, seed: int, depth: int, timeout: flo
     if drop is not None:
         odometry = [i for i, (is_lc, _) in enumerate(messages) if not is_lc]
         del messages[odometry[drop]]
-    run = L.run_live(stream, mode, workdir, messages=messages, params={"qos_depth": depth, **params},
+    # the node's own windows (flush_timeout 1 s, reorder_window 0.2 s) unless --windows fast (5 s each, the tests')
+    node_windows = {} if windows == "fast" else {"flush_timeout": 1.0, "reorder_window": 0.2}
+    run = L.run_live(stream, mode, workdir, messages=messages, params={**node_windows, **params},
                      timeout=timeout, depth=depth)
     poses = L.final_poses(run.recording, run.order, dim) if run.recording.paths else {}
     out: Dict[str, Any] = {"set": name, "mode": mode, "outliers": outliers, "keyframes": len(run.order),
@@ -63,6 +65,8 @@ def one(name: str, mode: str, outliers: int, seed: int, depth: int, timeout: flo
     if run.finished and drop is None:
         live = L.final_decisions(run.recording, L.decision_keys(stream), dim)
         out["decisions_equal"] = live == offline.accepted
+        out["decisions_differ"] = sorted(i for i in set(live) | set(offline.accepted)
+                                         if live.get(i) != offline.accepted.get(i))[:20]
         common = [k for k in poses if k in offline.poses]
         diff = [np.linalg.norm(poses[k].translation() - offline.poses[k].translation()) for k in common]
         out["max_pose_difference_m"] = round(float(max(diff)), 6) if diff else None
@@ -80,7 +84,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--outliers", type=int, nargs="+", default=None,
                    help="outliers per set (default: 0 for bovisa04, 100 for the others)")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--depth", type=int, default=20000, help="keep-last depth of the publisher and the node")
+    p.add_argument("--depth", type=int, default=20000, help="keep-last depth of the publisher")
+    p.add_argument("--windows", choices=("node", "fast"), default="node",
+                   help="the node's flush_timeout / reorder_window defaults, or the tests' 5 s ones")
     p.add_argument("--drop", type=int, default=None, help="leave out this odometry message (0-based)")
     p.add_argument("--timeout", type=float, default=900.0)
     p.add_argument("--param", action="append", default=[], help="node parameter NAME=VALUE")
@@ -91,7 +97,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         for i, name in enumerate(args.sets):
             outliers = args.outliers[i] if args.outliers else (0 if name.startswith("bovisa") else 100)
             r = one(name, args.mode, outliers, args.seed, args.depth, args.timeout, args.drop, params,
-                    Path(tmp) / name)
+                    Path(tmp) / name, args.windows)
             print(json.dumps(r), file=sys.stderr, flush=True)
             results.append(r)
     print(json.dumps({"results": results}, indent=1))

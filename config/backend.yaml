@@ -12,8 +12,8 @@
     map_frame: "map"
     # [ro] keyframes per iSAM2 update; groups are cut by keyframe count, as offline; [1, 100000]
     update_every: 10
-    # [ro] keep-last depth of the two input subscriptions; [1, 1000000]
-    qos_depth: 10000
+    # [ro] history of the two input subscriptions: 0 = keep all (a burst loses nothing: the writer waits), N = keep-last N (the decision topics keep-last this, 10000 when 0); [0, 1000000]
+    qos_depth: 0
     # s; minimum time between path/markers messages (0 = every update; always published after an idle flush); [0.0, 3600.0]
     publish_period: 0.5
     # s; when no edge arrived for this long, fold whatever is queued (bounds the latency at the end of a stream); [0.01, 3600.0]

@@ -51,6 +51,8 @@ RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "ho
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
+DRAIN_BATCH = 1000  # edges a subscription callback takes from its reader at most (then the other topic's turn)
+DECISIONS_DEPTH = 10000  # keep-last depth of the decision topics when the inputs keep all (qos_depth 0)
 SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
 WORKER_GRACE = 1.0  # s after SIGINT / SIGTERM for the worker to come back before main() leaves it behind
 # (its last write, the destruction and the exit take ~0.1 s more: all of it within 2 s of the signal)
@@ -171,18 +173,22 @@ class BackendNode(Node):
 
     def _create_interfaces(self) -> None:
         depth = int(self.values["qos_depth"])
-        edges_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+        # keep-all by default: a reliable reader then never overwrites an edge it has not taken (the
+        # writer waits instead), so a burst loses nothing (keep-last qos_depth when > 0)
+        edges_qos = QoSProfile(history=HistoryPolicy.KEEP_ALL if depth == 0 else HistoryPolicy.KEEP_LAST,
+                               depth=max(depth, 1), reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.VOLATILE)
+        depth = depth or DECISIONS_DEPTH
         latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         decisions_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.VOLATILE)
         intake = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(Odometry, "odometry_edges", lambda m: self._receive(m, EdgeKind.ODOMETRY), edges_qos,
-                                 callback_group=intake)
-        self.create_subscription(Odometry, "loop_closures", lambda m: self._receive(m, EdgeKind.LOOP_CLOSURE),
-                                 edges_qos, callback_group=intake)
+        self._edge_subscriptions: Dict[EdgeKind, Any] = {}
+        for topic, kind in (("odometry_edges", EdgeKind.ODOMETRY), ("loop_closures", EdgeKind.LOOP_CLOSURE)):
+            self._edge_subscriptions[kind] = self.create_subscription(
+                Odometry, topic, lambda m, kind=kind: self._receive_burst(m, kind), edges_qos, callback_group=intake)
         self.path_pub = self.create_publisher(Path, "path", latched)
         self.accepted_pub = self.create_publisher(Odometry, "loop_closures/accepted", decisions_qos)
         self.rejected_pub = self.create_publisher(Odometry, "loop_closures/rejected", decisions_qos)
@@ -218,6 +224,22 @@ class BackendNode(Node):
         self.inbox.wake()
 
     # ----------------------------------------------------------- intake
+    def _receive_burst(self, msg: Odometry, kind: EdgeKind) -> None:
+        """Subscription callback: this message, then up to DRAIN_BATCH more already waiting in the
+        reader, taken directly (the executor's round trip per message, a wait set each, is most of
+        the cost of a backlog: Bovisa-04's 11589 edges in a burst took minutes to come in)."""
+        self._receive(msg, kind)
+        sub = self._edge_subscriptions.get(kind)
+        for _ in range(DRAIN_BATCH if sub is not None else 0):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:  # the subscription is going away (shutdown): the executor owns the rest
+                return
+            if taken is None:
+                return
+            self._receive(taken[0], kind)
+
     def _receive(self, msg: Odometry, kind: EdgeKind) -> None:
         """Subscription callback: convert and hand over; a bad message is one warning and a counter."""
         try:
@@ -629,8 +651,20 @@ class _Signals:
             signal.signal(sig, handler)
 
 
+def default_transport(environ=os.environ) -> None:
+    """Fast DDS over UDP only, unless the user configured Fast DDS (FASTDDS_BUILTIN_TRANSPORTS or an
+    XML profile). Its default adds shared memory, whose segment a burst of edges overflows: the lost
+    samples then wait for the writer's heartbeat, and Bovisa-04's 11589 edges took minutes to arrive
+    instead of seconds (benchmarks/backlog.py). The node's readers announce only UDP, so any writer
+    sends to them over UDP. Must run before rclpy.init."""
+    if not any(k in environ for k in ("FASTDDS_BUILTIN_TRANSPORTS", "FASTRTPS_DEFAULT_PROFILES_FILE",
+                                      "FASTDDS_DEFAULT_PROFILES_FILE")):
+        environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Console script: `backend_node --ros-args --params-file config/backend.yaml -p mode:=sc`."""
+    default_transport()
     signals = _Signals()
     node: Optional[BackendNode] = None
     executor: Optional[MultiThreadedExecutor] = None

@@ -87,7 +87,9 @@ def node_parameters() -> List[ParamSpec]:
                   "after the final relinearisations, solve the graph again from the odometry guess (as a batch "
                   "solver starts) and keep the solution of lower objective (costs a second solve per flush)",
                   read_only=True),
-        ParamSpec("qos_depth", 10000, "keep-last depth of the two input subscriptions", 1, 1000000, read_only=True),
+        ParamSpec("qos_depth", 0, "history of the two input subscriptions: 0 = keep all (a burst loses nothing: "
+                  "the writer waits), N = keep-last N (the decision topics keep-last this, 10000 when 0)", 0, 1000000,
+                  read_only=True),
         ParamSpec("publish_period", 0.5, "s; minimum time between path/markers messages (0 = every update; "
                   "always published after an idle flush)", 0.0, 3600.0),
         ParamSpec("flush_timeout", 1.0, "s; when no edge arrived for this long, fold whatever is queued "

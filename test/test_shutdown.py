@@ -74,9 +74,10 @@ def grid_600(grid_world) -> Dict:
 
 
 @pytest.fixture(scope="module")
-def grid_800(grid_world) -> Dict:
-    """800 keyframes, 1119 edges, all in one flush: RRR_LONG does it in one update of ~3.5 s."""
-    return _first(grid_world, 800)
+def grid_1500(grid_world) -> Dict:
+    """The whole grid (1500 keyframes), all in one flush: RRR_LONG does it in one update of several
+    seconds (800 keyframes took 0.8-3.5 s, too close to the 1 s grace on a quiet machine)."""
+    return _first(grid_world, 1500)
 
 
 @pytest.fixture(scope="module")
@@ -224,11 +225,11 @@ def test_mid_flush_rrr_finish_rounds(backend_node, grid_600, tmp_path):
     assert len(doc["edges"]) == grid_600["edges"]
 
 
-def test_inside_one_long_update(backend_node, grid_800, tmp_path):
+def test_inside_one_long_update(backend_node, grid_1500, tmp_path):
     """RRR folds every edge in one update with its work unbounded, ~3.5 s of GTSAM without a question
     in between: the worker cannot come back in time, the node persists the edges (what a restart
     replays) and exits without it."""
-    world = grid_800
+    world = grid_1500
     state_file = tmp_path / "state.json"
 
     def persisted() -> int:
