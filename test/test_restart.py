@@ -158,16 +158,19 @@ def test_sigkill_mid_stream_and_restart_loses_nothing(grid, tmp_path, backend_no
     # topic stall on a loaded machine does not fold a group early (held loop closures wait hold_timeout)
     params = {"mode": mode, **FAST, "reorder_window": 3.0, "persist_path": str(state), "persist_period": 0.2}
 
-    # run 1: 70 % of the stream, SIGKILL once at least 35 % is persisted
+    # run 1: 35 % of the stream, and once at least 30 % is persisted the next 35 % and SIGKILL at once
+    # (the node takes a burst in well under a second since db1fcde: sent all together, everything
+    # was persisted before the kill)
     domain = H.private_domain()
     node = H.NodeProcess(domain, params, tmp_path / "node1.log")
     ros = H.Ros(domain)
     try:
         ros.publishers(len(messages))
         ros.wait_for_node()
-        cut = int(0.7 * len(messages))
-        ros.publish(messages[:cut])
-        _wait_for_file(state, int(0.35 * len(messages)), 60.0)
+        half, cut = int(0.35 * len(messages)), int(0.7 * len(messages))
+        ros.publish(messages[:half])
+        _wait_for_file(state, int(0.3 * len(messages)), 60.0)
+        ros.publish(messages[half:cut])
         rc1 = node.stop(signal.SIGKILL)
     finally:
         ros.close()
