@@ -24,7 +24,7 @@ setup(
             "evaluate = robust_backend.tools.evaluate:main",
             "dataset_to_bag = robust_backend.tools.dataset_to_bag:main",
             "play_bag = robust_backend.tools.play_bag:main",
-            "backend_node = robust_backend.node:main",
+            "backend_node = robust_backend.live.node:main",
         ],
     },
 )

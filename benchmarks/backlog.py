@@ -27,10 +27,10 @@ import numpy as np
 
 from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import load_dataset
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.tools import live_run as L
 
 

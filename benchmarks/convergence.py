@@ -38,11 +38,11 @@ from typing import Dict, List
 
 import gtsam
 
-from robust_backend.edges import EdgeKind, tangent_dim
+from robust_backend.core.edges import EdgeKind, tangent_dim
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input, load_dataset
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.robust.base import between_factor, gaussian_noise, pose_key, prior_factor
 
 #: Every outlier-free set in the shared datasets, by catalogue name (the iSAM copies of Manhattan,

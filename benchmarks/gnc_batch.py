@@ -31,7 +31,7 @@ import gtsam
 from robust_backend.datasets.base import Dataset
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.readers import chain_odometry
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.evaluation.sources import with_outliers
 from robust_backend.robust.base import between_factor, gaussian_noise, pose_key, prior_factor

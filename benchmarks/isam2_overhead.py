@@ -17,9 +17,9 @@ import gtsam
 
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.run import run_stream
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.robust.base import gaussian_noise, pose_key
 
 

@@ -25,9 +25,9 @@ import tempfile
 from pathlib import Path
 
 from robust_backend.datasets.bag_source import read_bag
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.tools import dataset_to_bag
 from robust_backend.tools import live_run as L
 

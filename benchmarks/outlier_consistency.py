@@ -22,7 +22,7 @@ from typing import Dict, List
 
 from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
-from robust_backend.edges import tangent_dim
+from robust_backend.core.edges import tangent_dim
 from robust_backend.evaluation.consistency import outlier_chi2
 from robust_backend.robust.mm import DEFAULTS as MM_DEFAULTS, inlier_chi2_bound
 from robust_backend.robust.chi2 import chi2_quantile

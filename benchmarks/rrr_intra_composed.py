@@ -20,7 +20,7 @@ from robust_backend.datasets.outliers import inject
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input
 from robust_backend.evaluation.sweep import PAPER_PARAMS
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 
 
 def intra_outcome(mode, members, how: str):

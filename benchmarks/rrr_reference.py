@@ -47,7 +47,7 @@ import gtsam
 from robust_backend.datasets.base import Dataset
 from robust_backend.datasets.catalogue import BICOCCA_VARIANTS
 from robust_backend.datasets.readers import chain_odometry
-from robust_backend.edges import Edge, tangent_dim
+from robust_backend.core.edges import Edge, tangent_dim
 from robust_backend.evaluation.metrics import ate_statistics, precision_recall, position_rmse
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.evaluation.sweep import PAPER_PARAMS

@@ -27,7 +27,7 @@ from robust_backend.datasets.catalogue import load
 from robust_backend.datasets.outliers import inject
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input
-from robust_backend.graph import BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.robust import rrr
 
 

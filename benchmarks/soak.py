@@ -31,11 +31,11 @@ import numpy as np
 
 from robust_backend.tools import live_run as H
 
-from robust_backend import persist
+from robust_backend.live import persist
 from robust_backend.evaluation.sources import load_dataset
 from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
 
 UPDATE_LINE = re.compile(r"update: group (\d+), (\d+) keyframes, \+(\d+)/-(\d+) loop closures, ([0-9.]+) s")

@@ -24,7 +24,7 @@ from typing import Dict, List
 import gtsam
 
 from robust_backend.datasets.catalogue import load
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.robust.sc import DEFAULTS as SC_DEFAULTS
 from robust_backend.tools import evaluate

@@ -4,7 +4,7 @@ Odometry: ``header.frame_id`` / ``child_frame_id`` = decimal source / target key
 ``header.stamp`` = time of the newer keyframe; ``pose.pose`` = T_source_target (2D: z = 0, a
 rotation about z); ``pose.covariance`` = inverse of the information over (x, y, z, rot x,
 rot y, rot z), 2D unused slots at variance 1e6 and ignored on reading; ``twist`` all zeros.
-The float details (and why they are as exact as they are) live in :mod:`robust_backend.wire`.
+The float details (and why they are as exact as they are) live in :mod:`msg_adapters.wire`.
 
 Path: ``header.frame_id`` = the map frame; one PoseStamped per keyframe in id order, its
 ``header.stamp`` the keyframe time and its ``header.frame_id`` the decimal keyframe id, so
@@ -17,10 +17,9 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, TypeVar, Union
 
 import numpy as np
 
-from robust_backend import wire
-from robust_backend.edges import Edge, EdgeKind, Pose
+from robust_backend.core.edges import Edge, EdgeKind, Pose
 
-from . import AdapterError
+from . import AdapterError, wire
 from .types import MessageTypes
 
 ODOMETRY = "nav_msgs/msg/Odometry"

@@ -26,11 +26,11 @@ from msg_adapters import AdapterError
 from msg_adapters.edges import (edge_to_odometry, msg_to_pose, odometry_to_edge, path_to_poses, pose_to_msg,
                                 poses_to_path)
 from msg_adapters.types import rclpy_types, rosbags_types
-from robust_backend import wire
+from msg_adapters import wire
 from robust_backend.datasets import bag_layout as L
 from robust_backend.datasets.bag_source import read_bag
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.tools import dataset_to_bag, evaluate
 

@@ -16,7 +16,7 @@ import pytest
 
 from robust_backend.datasets import DatasetNotFound, available, load, load_file
 from robust_backend.datasets import bovisa_association, catalogue, readers
-from robust_backend.edges import EdgeKind, is_positive_definite, ros_to_gtsam_order
+from robust_backend.core.edges import EdgeKind, is_positive_definite, ros_to_gtsam_order
 
 # SOURCES.md "counts (counted here)": vertices (or distinct ids when there are no vertex lines),
 # odometry = distinct {i, i+1} pairs with an edge, loop closures = all other edges.

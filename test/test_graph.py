@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from robust_backend.edges import Edge, EdgeKind
-from robust_backend.graph import Backend, BackendSettings, EdgeRejected
+from robust_backend.core.edges import Edge, EdgeKind
+from robust_backend.core.graph import Backend, BackendSettings, EdgeRejected
 from robust_backend.robust import make_mode
 
 INFO2 = np.diag([100.0, 100.0, 400.0])
@@ -106,7 +106,7 @@ def test_a_final_pass_that_raises_the_objective_is_redone_by_levenberg_marquardt
     plain = backend()
     plain.run(edges)
     b = Overshooting(make_mode("gauss", 2), BackendSettings(dim=2, update_every=5))
-    with caplog.at_level("INFO", logger="robust_backend.graph"):
+    with caplog.at_level("INFO", logger="robust_backend.core.graph"):
         b.run(edges)
     assert b.shots == 0 and any("raised the objective" in r.getMessage() for r in caplog.records)
     assert not b.faults

@@ -23,9 +23,9 @@ from hypothesis import strategies as st
 from msg_adapters import AdapterError
 from msg_adapters.edges import edge_to_odometry, odometry_to_edge
 from msg_adapters.types import default_rosbags_types
-from robust_backend.edges import Edge, EdgeKind
-from robust_backend.graph import MAX_ESTIMATE, REJECT_REASONS, Backend, BackendSettings, EdgeRejected
-from robust_backend.live import LiveGraph, LiveSettings
+from robust_backend.core.edges import Edge, EdgeKind
+from robust_backend.core.graph import MAX_ESTIMATE, REJECT_REASONS, Backend, BackendSettings, EdgeRejected
+from robust_backend.live.live import LiveGraph, LiveSettings
 from robust_backend.robust import MODES, State, make_mode
 
 ADAPTER_REASONS = {"bad_frame_id", "not_finite", "bad_quaternion", "not_positive_definite", "wrong_dimension",
@@ -455,7 +455,7 @@ def test_hostile_messages_into_the_live_node(tmp_path, backend_node):
     per refusal and no traceback, and the map is the clean ring's: every keyframe in the path, the
     estimate within 1 % RMSE of the clean ring alone, no hostile loop closure accepted."""
     from robust_backend.tools import live_run as H
-    from robust_backend import persist
+    from robust_backend.live import persist
     from robust_backend.evaluation.metrics import position_rmse
 
     world, stream, clean, hostile, messages = _ring_with_hostile_messages()

@@ -10,10 +10,10 @@ import pytest
 from robust_backend.datasets import synthetic
 from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation.run import run_stream
-from robust_backend.graph import Backend, BackendSettings
-from robust_backend.live import LiveGraph, LiveSettings
+from robust_backend.core.graph import Backend, BackendSettings
+from robust_backend.live.live import LiveGraph, LiveSettings
 from robust_backend.robust import make_mode
 
 

@@ -24,7 +24,7 @@ from robust_backend.datasets.stream import robot_stream  # noqa: E402
 from robust_backend.evaluation.metrics import position_rmse  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.evaluation.sources import as_received  # noqa: E402
-from robust_backend.graph import BackendSettings  # noqa: E402
+from robust_backend.core.graph import BackendSettings  # noqa: E402
 from robust_backend.robust import MODES, State  # noqa: E402
 
 FAST = H.FAST
@@ -273,7 +273,7 @@ def test_a_lost_odometry_message_does_not_end_the_map(tmp_path):
     """One odometry message of the grid world never sent (a sample DDS lost): the node holds what
     continues from it, bridges the gap after hold_timeout with one odometry_gap warning, and the path
     has every keyframe; nothing is refused."""
-    from robust_backend.edges import EdgeKind
+    from robust_backend.core.edges import EdgeKind
 
     stream = robot_stream(synthetic.generate("synthetic_grid"))
     messages = H.stream_messages(stream)

@@ -12,7 +12,7 @@ import pytest
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.outliers import POLICIES, inject, normalize_policy
 from robust_backend.datasets.synthetic import grid_world, ring_world
-from robust_backend.edges import Edge, EdgeKind, pose_vector
+from robust_backend.core.edges import Edge, EdgeKind, pose_vector
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from msg_adapters.outputs import (ACCEPTED_RGB, MARKER_ID_ACCEPTED, MARKER_ID_RE
                                   Status, decision_message, diagnostics_message, diagnostics_values,
                                   latency_summary, marker_array, path_message, path_xy)
 from msg_adapters.types import default_rosbags_types, rclpy_types
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 
 
 def _serialize(types, msg, name):

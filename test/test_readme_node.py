@@ -1,16 +1,16 @@
 """The docs stay true: docs/parameters.md has a row per parameter spec, with its default and range
-(regenerate the table with `python -m robust_backend.parameters --readme docs/parameters.md`), and
+(regenerate the table with `python -m robust_backend.live.parameters --readme docs/parameters.md`), and
 the README's node section names the topics, services and how to run the node."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from robust_backend import parameters as P
+from robust_backend.live import parameters as P
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PARAMETERS_DOC = ROOT / "docs" / "parameters.md"
-FIX = "regenerate it: python -m robust_backend.parameters --readme docs/parameters.md"
+FIX = "regenerate it: python -m robust_backend.live.parameters --readme docs/parameters.md"
 
 
 def _rows() -> dict:
@@ -45,4 +45,4 @@ def test_config_yaml_is_the_generated_one():
     parameter with its default: it is generated, and must not drift from the specs."""
     path = ROOT / "config" / "backend.yaml"
     assert path.read_text() == P.yaml_text(P.node_parameters()), \
-        "config/backend.yaml is stale; regenerate it: python -m robust_backend.parameters --yaml config/backend.yaml"
+        "config/backend.yaml is stale; regenerate it: python -m robust_backend.live.parameters --yaml config/backend.yaml"

@@ -21,14 +21,14 @@ import pytest
 
 from robust_backend.tools import live_run as H
 
-from robust_backend import persist
+from robust_backend.live import persist
 from robust_backend.datasets import synthetic
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import EdgeKind
+from robust_backend.core.edges import EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.evaluation.run import run_stream
-from robust_backend.graph import Backend, BackendSettings
-from robust_backend.live import LiveGraph, LiveSettings
+from robust_backend.core.graph import Backend, BackendSettings
+from robust_backend.live.live import LiveGraph, LiveSettings
 from robust_backend.robust import State, make_mode
 
 FAST = {"flush_timeout": 0.5, "diagnostics_period": 0.25, "publish_period": 0.5}

@@ -11,9 +11,9 @@ import pytest
 from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
-from robust_backend.graph import Backend, BackendSettings
+from robust_backend.core.graph import Backend, BackendSettings
 from robust_backend.robust import MODES, State, make_mode
 from robust_backend.robust import dcs as dcs_module
 from robust_backend.robust import mm as mm_module

@@ -12,10 +12,10 @@ import pytest
 from square_world import square_laps
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.stream import robot_stream
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation.metrics import position_rmse
-from robust_backend import final_restart
-from robust_backend.graph import Backend, BackendSettings
+from robust_backend.core import final_restart
+from robust_backend.core.graph import Backend, BackendSettings
 from robust_backend.robust import State, make_mode
 from robust_backend.robust import chi2, rrr, rrr_chain
 from robust_backend.robust.base import LoopClosure
@@ -700,7 +700,7 @@ def test_a_restart_process_that_dies_is_solved_in_the_backend(monkeypatch, caplo
     here, _, _ = run(ds, {"rrr.cluster_window": 3})
     monkeypatch.setattr(final_restart, "MIN_FACTORS", 0)
     monkeypatch.setattr(final_restart.RestartAside, "__init__", _then_kill(final_restart.RestartAside.__init__))
-    with caplog.at_level(logging.WARNING, logger="robust_backend.graph"):
+    with caplog.at_level(logging.WARNING, logger="robust_backend.core.graph"):
         aside, _, _ = run(ds, {"rrr.cluster_window": 3})
     assert "solved in this process instead" in caplog.text
     assert _outcome(aside) == _outcome(here)

@@ -21,11 +21,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from robust_backend import graph as graph_module
-from robust_backend import passes
-from robust_backend.edges import Edge, EdgeKind
-from robust_backend.graph import MAX_ESTIMATE, Backend, BackendSettings
-from robust_backend.live import LiveGraph, LiveSettings
+from robust_backend.core import graph as graph_module
+from robust_backend.core import passes
+from robust_backend.core.edges import Edge, EdgeKind
+from robust_backend.core.graph import MAX_ESTIMATE, Backend, BackendSettings
+from robust_backend.live.live import LiveGraph, LiveSettings
 from robust_backend.robust import MODES, State, make_mode
 from robust_backend.robust.base import aux_key, pose_key
 from robust_backend.robust.base import Selection

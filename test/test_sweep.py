@@ -18,7 +18,7 @@ import pytest
 
 from robust_backend.datasets import synthetic
 from robust_backend.datasets.outliers import inject
-from robust_backend.edges import Edge, EdgeKind
+from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation import consistency, paper_numbers, report, sweep
 
 REPO = Path(__file__).resolve().parents[1]

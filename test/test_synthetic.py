@@ -10,7 +10,7 @@ import pytest
 
 from robust_backend.datasets.base import Dataset, classify
 from robust_backend.datasets.synthetic import SYNTHETIC_NAMES, generate, grid_world, ring_world
-from robust_backend.edges import Pose, pose_vector, pose_xy
+from robust_backend.core.edges import Pose, pose_vector, pose_xy
 
 
 def rmse(estimate: Dict[int, Pose], truth: Dict[int, Pose]) -> float:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
-from ..edges import EdgeKind, Pose
+from ..core.edges import EdgeKind, Pose
 from . import bag_layout as L
 from .stream import Stream
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
-from ..edges import Edge, EdgeKind, Pose
+from ..core.edges import Edge, EdgeKind, Pose
 
 
 @dataclass

@@ -15,7 +15,7 @@ from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import gtsam
 
-from ..edges import Pose
+from ..core.edges import Pose
 from .base import Dataset
 from .readers import (
     GroundTruth,

@@ -26,7 +26,7 @@ from typing import List, Optional, Tuple
 import gtsam
 import numpy as np
 
-from ..edges import Edge, EdgeKind, Pose, is_positive_definite, tangent_dim
+from ..core.edges import Edge, EdgeKind, Pose, is_positive_definite, tangent_dim
 from .base import Dataset, classify
 
 POLICIES: Tuple[str, ...] = ("random", "local", "group", "localgroup")

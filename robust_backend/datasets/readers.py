@@ -38,7 +38,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import gtsam
 import numpy as np
 
-from ..edges import Edge, Pose, wrap_angle
+from ..core.edges import Edge, Pose, wrap_angle
 from .base import Dataset, classify
 
 PathLike = Union[str, os.PathLike]

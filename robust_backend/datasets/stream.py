@@ -9,7 +9,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Dict, List
 
-from ..edges import Edge, EdgeKind
+from ..core.edges import Edge, EdgeKind
 from .base import Dataset, delivery_order
 
 DEFAULT_RATE_HZ = 10.0

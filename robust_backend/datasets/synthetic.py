@@ -25,7 +25,7 @@ from typing import Callable, Dict, List, Sequence, Tuple
 import gtsam
 import numpy as np
 
-from ..edges import Edge, EdgeKind, Pose
+from ..core.edges import Edge, EdgeKind, Pose
 from .base import Dataset, classify
 
 #: information of the real Ring file (g2o numbers, already x, y, theta order)

@@ -14,7 +14,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..datasets.base import Dataset
-from ..edges import tangent_dim
+from ..core.edges import tangent_dim
 from ..robust.chi2 import chi2_quantile
 
 QUANTILE = 0.95

@@ -8,7 +8,7 @@ from typing import Dict, Mapping, Optional, Set
 import gtsam
 import numpy as np
 
-from ..edges import Pose, pose_position
+from ..core.edges import Pose, pose_position
 
 
 def position_rmse(estimate: Mapping[int, Pose], ground_truth: Mapping[int, Pose], align: bool = False) -> float:

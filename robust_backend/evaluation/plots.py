@@ -8,7 +8,7 @@ from typing import Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..edges import Pose, pose_xy
+from ..core.edges import Pose, pose_xy
 
 
 def _pyplot():

@@ -5,8 +5,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, Mapping, Optional
 
-from ..edges import EdgeKind, Pose
-from ..graph import Backend, BackendSettings
+from ..core.edges import EdgeKind, Pose
+from ..core.graph import Backend, BackendSettings
 from ..robust import State, make_mode
 from ..datasets.stream import Stream
 from .metrics import ate_statistics, max_f_scores, precision_recall, position_rmse

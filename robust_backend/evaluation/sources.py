@@ -5,10 +5,10 @@ import os
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional
 
-from .. import wire
+from msg_adapters import wire
 from ..datasets.base import Dataset
 from ..datasets.stream import Stream, robot_stream
-from ..edges import Pose
+from ..core.edges import Pose
 
 
 def load_dataset(name: str, data_dir: Optional[str] = None, ground_truth: Optional[str] = None,
@@ -53,7 +53,7 @@ def trial_label(outliers: int, policy: str, seed: int, group_size: int) -> Dict[
 
 
 def as_received(stream: Stream) -> Stream:
-    """The stream as a node decodes it from messages (see :mod:`robust_backend.wire`), so that
+    """The stream as a node decodes it from messages (see :mod:`msg_adapters.wire`), so that
     scoring a dataset and scoring its bag feed iSAM2 the same bits."""
     return Stream([wire.round_trip_edge(e) for e in stream.edges], list(stream.false), dict(stream.keyframe_stamps))
 

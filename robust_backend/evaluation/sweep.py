@@ -331,7 +331,7 @@ def _base_dataset(name: str, data_dir: Optional[str]):
 
 
 def settings_for(key: TrialKey, dim: int):
-    from ..graph import BackendSettings
+    from ..core.graph import BackendSettings
 
     return BackendSettings(**{"dim": dim, **dict(key.settings)})
 
@@ -388,7 +388,7 @@ def failed_record(key: TrialKey, trial, err: BaseException) -> Dict[str, Any]:
 def trajectory_arrays(poses, ground_truth, align: bool) -> Dict[str, np.ndarray]:
     """Estimate xy (aligned onto the ground truth for real sets, as the paper plots them) and
     the ground truth xy over the same keyframes, as float32."""
-    from ..edges import pose_xy
+    from ..core.edges import pose_xy
     from .metrics import aligned_positions
 
     if ground_truth and align:

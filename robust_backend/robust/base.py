@@ -15,7 +15,7 @@ from typing import Any, Collection, Dict, List, Mapping, Sequence
 import gtsam
 import numpy as np
 
-from ..edges import Edge, Pose
+from ..core.edges import Edge, Pose
 
 
 def pose_key(keyframe: int) -> int:

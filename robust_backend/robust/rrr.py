@@ -38,7 +38,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
 
-from ..edges import Edge
+from ..core.edges import Edge
 from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
 from .rrr_chain import IntraOutcome, OdometryChain

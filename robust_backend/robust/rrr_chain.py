@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import gtsam
 import numpy as np
 
-from ..edges import Edge, Pose, tangent_dim
+from ..core.edges import Edge, Pose, tangent_dim
 from .base import between_factor, gaussian_noise, pose_key, prior_factor
 from .chi2 import chi2_quantile
 

@@ -1,6 +1,6 @@
 """A second process for RRR's intra-cluster tests, so that a batch of them uses both cores.
 
-The worker (a :mod:`robust_backend.child`) holds its own :class:`~.rrr_chain.OdometryChain`, fed
+The worker (a :mod:`robust_backend.core.child`) holds its own :class:`~.rrr_chain.OdometryChain`, fed
 the same odometry and loop-closure edges in the same order as the mode's (they pickle exactly),
 so it reaches the same verdicts bit for bit; a batch is one message out and one back.
 
@@ -15,8 +15,8 @@ import weakref
 from multiprocessing.connection import Connection
 from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
-from .. import child
-from ..edges import Edge
+from ..core import child
+from ..core.edges import Edge
 from .rrr_chain import IntraOutcome, OdometryChain
 
 log = logging.getLogger(__name__)
@@ -103,6 +103,6 @@ def serve(conn: Connection) -> None:
 
 
 def main(fd: int) -> None:
-    """The child's entry point (robust_backend.child.spawn): warnings to stderr, then :func:`serve`."""
+    """The child's entry point (robust_backend.core.child.spawn): warnings to stderr, then :func:`serve`."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     serve(Connection(fd))

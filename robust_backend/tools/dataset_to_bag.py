@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, List, Optional
 from ..datasets import bag_layout as L
 from ..datasets.base import Dataset
 from ..datasets.stream import DEFAULT_RATE_HZ, Stream, robot_stream
-from ..edges import EdgeKind
+from ..core.edges import EdgeKind
 
 PROG = "dataset_to_bag"
 PROGRESS_MIN_EDGES = 2000  # a progress bar (on a terminal) for sets that take a second or more

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from ..datasets import synthetic
-from ..edges import EdgeKind, Pose
+from ..core.edges import EdgeKind, Pose
 from ..evaluation.metrics import precision_recall, position_rmse
 from ..evaluation.plots import plot_paths
 from ..evaluation.sweep import PAPER_PARAMS
@@ -123,7 +123,7 @@ def run_offline_modes(args: argparse.Namespace) -> Tuple[List[Dict[str, Any]], L
     from ..datasets.outliers import inject
     from ..datasets.stream import robot_stream
     from ..evaluation.run import run_stream
-    from ..graph import BackendSettings
+    from ..core.graph import BackendSettings
 
     world = inject(synthetic.generate(args.world, seed=0), args.outliers, policy=args.policy, seed=args.seed)
     stream = robot_stream(world)

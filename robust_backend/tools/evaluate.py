@@ -16,7 +16,7 @@ import math
 import sys
 from typing import Any, Dict, List, Optional
 
-from ..graph import BackendSettings
+from ..core.graph import BackendSettings
 from ..robust import MODES
 
 

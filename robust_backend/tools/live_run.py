@@ -249,7 +249,7 @@ def stream_messages(stream, types=None) -> List[Tuple[bool, Any]]:
     """The stream's edges as (is_loop_closure, nav_msgs/Odometry) in delivery order (rclpy classes)."""
     from msg_adapters.edges import edge_to_odometry
     from msg_adapters.types import rclpy_types
-    from robust_backend.edges import EdgeKind
+    from robust_backend.core.edges import EdgeKind
 
     types = types or rclpy_types()
     return [(e.kind is EdgeKind.LOOP_CLOSURE, edge_to_odometry(e, types)) for e in stream.edges]
@@ -257,7 +257,7 @@ def stream_messages(stream, types=None) -> List[Tuple[bool, Any]]:
 
 def keyframe_order(stream) -> List[int]:
     """Keyframe ids in creation order (what the node's path is ordered by)."""
-    from robust_backend.edges import EdgeKind
+    from robust_backend.core.edges import EdgeKind
 
     order: List[int] = []
     seen = set()
@@ -277,7 +277,7 @@ def edge_key(source: int, target: int, stamp: float, pose) -> Tuple:
 
 def decision_keys(stream) -> Dict[Tuple, int]:
     """Loop-closure index (arrival ordinal, as the Backend numbers them) by edge key."""
-    from robust_backend.edges import EdgeKind
+    from robust_backend.core.edges import EdgeKind
 
     out: Dict[Tuple, int] = {}
     n = 0
@@ -380,7 +380,7 @@ def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple
     """Start backend_node in ``mode``, feed it (``bag`` with play_bag, else ``messages`` or ``stream``
     published from here, keep-last ``depth``, default all of them), wait until it has folded every
     edge of ``stream``, stop it (SIGINT)."""
-    from ..edges import EdgeKind
+    from ..core.edges import EdgeKind
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from ..graph import BackendSettings
+from ..core.graph import BackendSettings
 from .evaluate import add_settings_arguments, settings_from
 
 

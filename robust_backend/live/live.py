@@ -41,8 +41,8 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .edges import Edge, EdgeKind, identity, tangent_dim
-from .graph import Backend, EdgeRejected, UpdateReport
+from ..core.edges import Edge, EdgeKind, identity, tangent_dim
+from ..core.graph import Backend, EdgeRejected, UpdateReport
 
 
 @dataclass

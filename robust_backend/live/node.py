@@ -39,12 +39,13 @@ from msg_adapters.edges import odometry_to_edge
 from msg_adapters.outputs import Status, decision_message, diagnostics_message, marker_array, path_message
 from msg_adapters.types import rclpy_types
 
+from ..core import child
+from ..core.edges import Edge, EdgeKind
+from ..core.graph import Backend
+from ..robust import State
 from . import parameters as P
-from . import child, persist, snapshot
-from .edges import Edge, EdgeKind
-from .graph import Backend
+from . import persist, snapshot
 from .live import FoldResult, LiveGraph, LiveSettings, Refusal
-from .robust import State
 
 RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "hold_timeout", "diagnostics_period",
            "output_dir", "markers.line_width", "persist_period")

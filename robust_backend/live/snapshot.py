@@ -14,8 +14,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .edges import Edge, gtsam_to_ros_order
-from .graph import Backend
+from ..core.edges import Edge, gtsam_to_ros_order
+from ..core.graph import Backend
 
 
 def _upper(matrix: np.ndarray) -> List[float]:

@@ -26,9 +26,9 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import gtsam
 import numpy as np
 
+from ..core.edges import Edge, EdgeKind
+from ..core.graph import Backend
 from . import snapshot
-from .edges import Edge, EdgeKind
-from .graph import Backend
 from .live import LiveGraph
 
 FORMAT = "robust_backend/persist"

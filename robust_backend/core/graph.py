@@ -24,7 +24,7 @@ from .edges import Edge, EdgeKind, Pose, is_positive_definite, pose_is_finite, p
 from .final_restart import RestartAside
 from .passes import (MAX_ESTIMATE, SolverFault, converge, damped_solve, error_text as _text, estimate_is_sane,
                      fresh_isam, new_isam, pose_positions, robust_fresh_isam, rose)
-from .robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
+from ..robust.base import (Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor,
                           gaussian_noise, pose_key, prior_factor)
 
 log = logging.getLogger(__name__)

@@ -28,7 +28,8 @@ from typing import Dict, Mapping, Sequence, Tuple
 import gtsam
 import numpy as np
 
-from .edges import Edge, Pose, gtsam_to_ros_order, is_positive_definite, ros_to_gtsam_order, tangent_dim, wrap_angle
+from robust_backend.core.edges import (Edge, Pose, gtsam_to_ros_order, is_positive_definite, ros_to_gtsam_order,
+                                      tangent_dim, wrap_angle)
 
 UNUSED_VARIANCE = 1.0e6
 PLANAR_SLOTS = (0, 1, 5)  # (x, y, rot z) in the ROS 6x6

@@ -2,7 +2,7 @@
 while the main process runs the incremental estimate's own final passes: the two are independent
 until their objectives are compared, and each takes up to a minute on City10000 (RRR).
 
-The child (a :mod:`robust_backend.child`) gets the graph's factors (in slot order) and the
+The child (a :mod:`robust_backend.core.child`) gets the graph's factors (in slot order) and the
 odometry guess, runs the restart's passes with the same functions as the Backend (passes.py:
 a fresh iSAM2 per pass, the same checks and stopping rule) and answers with the linearisation
 point of its last pass; the Backend rebuilds its iSAM2 there, which is the child's final state to
@@ -121,7 +121,7 @@ def solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, dim: int, offs
 
 
 def main(fd: int) -> None:
-    """The child's entry point (robust_backend.child.spawn): one restart, then exit."""
+    """The child's entry point (robust_backend.core.child.spawn): one restart, then exit."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     conn = Connection(fd)
     try:
