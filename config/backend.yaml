@@ -1,4 +1,4 @@
-# backend_node parameters, with their defaults (generated from robust_backend/parameters.py).
+# backend_node parameters, with their defaults (generated from robust_backend/live/parameters.py).
 #   backend_node --ros-args --params-file config/backend.yaml [-p mode:=sc]
 # Applies to a node named backend_node in any namespace; for a renamed node use '/**:'.
 # [ro] = read-only: set it at startup (file or -p), a change needs a restart.
