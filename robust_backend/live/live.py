@@ -56,7 +56,8 @@ class LiveSettings:
 
 
 class Held(NamedTuple):
-    """A loop closure waiting for its keyframe: when it arrived, and the update time spent by then."""
+    """An edge waiting for its keyframe (a loop closure, or odometry from a keyframe not created
+    yet): when it arrived, and the update time spent by then."""
 
     edge: Edge
     arrival: float
@@ -131,8 +132,9 @@ class LiveGraph:
 
     def _offer_odometry(self, edge: Edge, now: float) -> List[Refusal]:
         known = self.backend.keyframe_ordinal
-        if known and ((edge.source not in known and edge.target not in known and edge.source > self._max_id)
-                      or self._jumps(edge)):
+        late = edge.source not in known and edge.target not in known and (self._max_id is None
+                                                                          or edge.source > self._max_id)
+        if known and (late or self._jumps(edge)):
             # its source may still come (a message before it late or lost), or a dead end stamped far ahead
             self._held_odometry.setdefault(edge.source, []).append(Held(edge, now, self._busy))
             self._held_odometry_count += 1
@@ -150,9 +152,7 @@ class LiveGraph:
                 and edge.stamp - self.backend.keyframe_stamp.get(head, edge.stamp) > self.settings.odometry_stamp_jump)
 
     def _extended(self, edge: Edge, now: float) -> List[Refusal]:
-        """The chain grew by ``edge``: new keyframes, held odometry continuing from the new head
-        submitted (the first of each; a second one from the same keyframe is a branch and refused),
-        held loop closures released or expired."""
+        """The chain grew by ``edge``: its new keyframes, then the held odometry that continues from it."""
         return self._grown(edge, now) + self._extended_from_head(now)
 
     def _extended_from_head(self, now: float) -> List[Refusal]:
@@ -171,6 +171,7 @@ class LiveGraph:
             refusals += self._grown(waiting[0].edge, now)
 
     def _grown(self, edge: Edge, now: float) -> List[Refusal]:
+        """``edge`` went in: the keyframes it created, held loop closures released or expired."""
         self._chain_moved = max(self._chain_moved, (now, self._busy))
         self._odom_watermark = max(self._odom_watermark, self.backend.keyframe_stamp.get(edge.source, edge.stamp))
         ordinal = self.backend.keyframe_ordinal
@@ -203,16 +204,11 @@ class LiveGraph:
 
     def _take_held(self, wanted: Callable[[Held], bool]) -> List[Held]:
         """Remove and return the held loop closures ``wanted`` picks (arrival order kept; asked once each)."""
-        return self._take(self._held, wanted)
-
-    @staticmethod
-    def _take(held: List[Held], wanted: Callable[[Held], bool]) -> List[Held]:
-        """Remove from ``held`` (in place) and return what ``wanted`` picks, in arrival order."""
         taken: List[Held] = []
         kept: List[Held] = []
-        for h in held:
-            (taken if wanted(h) else kept).append(h)
-        held[:] = kept
+        for held in self._held:
+            (taken if wanted(held) else kept).append(held)
+        self._held = kept
         return taken
 
     def _release(self) -> List[Refusal]:

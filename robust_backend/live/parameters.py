@@ -37,22 +37,23 @@ class ParamSpec:
         return isinstance(self.default, float)
 
 
-def mode_defaults() -> Dict[str, Any]:
-    """Every robust mode's parameters with their defaults (each mode module's ``DEFAULTS``)."""
+def _from_mode_modules(name: str) -> Dict[str, Any]:
+    """The dicts every robust mode's module holds under ``name``, merged."""
     out: Dict[str, Any] = {}
     for cls in MODES.values():
         module = sys.modules.get(getattr(cls, "__module__", ""))
-        out.update(getattr(module, "DEFAULTS", {}) or {})
+        out.update(getattr(module, name, {}) or {})
     return out
+
+
+def mode_defaults() -> Dict[str, Any]:
+    """Every robust mode's parameters with their defaults (each mode module's ``DEFAULTS``)."""
+    return _from_mode_modules("DEFAULTS")
 
 
 def _mode_descriptions() -> Dict[str, str]:
     """Each mode module's DESCRIPTIONS (a parameter without one gets a generic line)."""
-    out: Dict[str, str] = {}
-    for cls in MODES.values():
-        module = sys.modules.get(getattr(cls, "__module__", ""))
-        out.update(getattr(module, "DESCRIPTIONS", {}) or {})
-    return out
+    return _from_mode_modules("DESCRIPTIONS")
 
 
 def node_parameters() -> List[ParamSpec]:
