@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from msg_adapters import AdapterError
-from msg_adapters.edges import edge_to_odometry, odometry_to_edge
+from msg_adapters.edges import edge_to_odometry, odometry_to_edge, parse_id
 from msg_adapters.types import default_rosbags_types
 from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.core.graph import MAX_ESTIMATE, REJECT_REASONS, Backend, BackendSettings, EdgeRejected
@@ -441,9 +441,15 @@ def test_hostile_messages_leave_the_clean_map_in_every_mode(mode):
         assert taken, "the hostile draws hold well-formed loop closures (else this test checks nothing)"
     if taken:  # gauss takes every one; MM one its model cannot tell (chi2 under its switch point, e.g. 41 < 92)
         # the clean ring with only those hostile messages, in the same place of the stream
-        keys = {(e.source, e.target, round(e.stamp, 6)) for e in taken}
-        only = [(is_lc, m) for is_lc, m in hostile if is_lc and (
-            m.header.frame_id, m.child_frame_id) in {(str(k[0]), str(k[1])) for k in keys}]
+        pairs = {(e.source, e.target) for e in taken}
+
+        def names_a_pair(m) -> bool:  # ids as the adapter reads them ("-0", "05" name keyframes 0 and 5)
+            try:
+                return (parse_id(m.header.frame_id), parse_id(m.child_frame_id)) in pairs
+            except AdapterError:
+                return False
+
+        only = [(is_lc, m) for is_lc, m in hostile if is_lc and names_a_pair(m)]
         half = len(clean) // 2
         expected = position_rmse(_live_graph_run(mode, clean[:half] + only + clean[half:]).backend.poses(),
                                  world.ground_truth)
