@@ -182,6 +182,13 @@ def _log_has(node, text: str) -> bool:
     return text in node.log()
 
 
+def _flushing_all(world: Dict) -> Callable:
+    """Ready when a flush runs over every edge of ``world`` (under load the loop closures can come
+    after an idle flush of the odometry alone, which the next edge cuts before any signal)."""
+    line = f"{FLUSH_LINE} over {world['edges']} edges"
+    return lambda ros, node: _log_has(node, line)
+
+
 SIGNALS = [signal.SIGINT, signal.SIGTERM]
 
 
@@ -211,14 +218,14 @@ def test_mid_update(backend_node, grid, tmp_path, sig):
 def test_mid_flush_final_relinearisations(backend_node, grid_600, tmp_path):
     params = {**ONE_FLUSH, "isam2.final_tolerance": 0.0, "isam2.final_error_tolerance": 0.0}  # all 50 passes
     run = _stop_in_state(tmp_path, "mid_flush_passes", "sc", params, grid_600["messages"],
-                         lambda ros, node: _log_has(node, FLUSH_LINE), signal.SIGINT, debug=True)
+                         _flushing_all(grid_600), signal.SIGINT, debug=True)
     assert CUT_LINE in run["log"], run["log"][-3000:]  # the flush stopped at its next question
 
 
 def test_mid_flush_rrr_finish_rounds(backend_node, grid_600, tmp_path):
     state_file = tmp_path / "state.json"
     run = _stop_in_state(tmp_path, "mid_flush_rrr", "rrr", {**ONE_FLUSH, **RRR_EACH, "persist_path": str(state_file)},
-                         grid_600["messages"], lambda ros, node: _log_has(node, FLUSH_LINE), signal.SIGTERM,
+                         grid_600["messages"], _flushing_all(grid_600), signal.SIGTERM,
                          debug=True)
     assert CUT_LINE in run["log"], run["log"][-3000:]
     doc = json.loads(state_file.read_text())

@@ -344,7 +344,8 @@ class BackendNode(Node):
             return True
         if not self._flush_noted:  # once per flush (tests wait for it to stop a node mid-flush)
             self._flush_noted = True
-            self.get_logger().debug("flush: finish rounds / final relinearisations running (a new edge or a stop cuts them)")
+            self.get_logger().debug(f"flush: finish rounds / final relinearisations running over {len(self.backend.arrivals)} "
+                                    f"edges (a new edge or a stop cuts them)")
         return len(self.inbox) > 0
 
     def _work(self) -> None:
