@@ -1,4 +1,4 @@
-"""`gauss` on every outlier-free set against a batch Levenberg-Marquardt solve of the same graph: RMSE between them, objectives, times.
+"""`gauss` on every outlier-free set against batch LM on the same graph: RMSE, objectives, times (JSON).
 
 For each set (a catalogue name or a g2o / TORO / iSAM file): the stream `evaluate` feeds the
 back-end (through the message encoding), run through a Backend in `gauss` with the default

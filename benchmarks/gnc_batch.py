@@ -1,5 +1,6 @@
-"""GTSAM's Graduated Non-Convexity (Yang et al., RA-L 2020) in batch, on a dataset with injected
-outliers: a lead for a mode, not one of ours.
+"""GTSAM's Graduated Non-Convexity in batch on a set with injected outliers: RMSE, loop closures kept (JSON).
+
+Yang et al., RA-L 2020: a lead for a mode, not one of ours.
 
 The whole graph (odometry as known inliers, every loop closure) solved once by
 ``gtsam.GncLMOptimizer`` from the odometry guess, with Geman-McClure (``gm``) or truncated least

@@ -1,5 +1,7 @@
-"""Hostile inputs, counted (issue 8): the strategies of test/test_hostile.py run longer, every
-failure counted instead of stopping at the first. Prints JSON: per mode the number of hostile
+"""Hostile inputs per mode (issue 8): tried, accepted, refused, rolled back, crashed, corrupted (JSON).
+
+The strategies of test/test_hostile.py run longer, every failure counted instead of stopping at
+the first. Prints JSON: per mode the number of hostile
 inputs tried, accepted, refused by reason, solver faults rolled back, and the number that crashed
 (an exception other than a refusal), corrupted the estimate (not finite, out of bounds or missing
 folded keyframes) or were miscounted. The last three must be 0.

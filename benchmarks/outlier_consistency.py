@@ -1,4 +1,4 @@
-"""How many injected false loop closures agree with the ground truth, i.e. no back-end can reject them.
+"""How many injected false loop closures agree with the ground truth (no back-end can reject them; JSON).
 
 A local outlier joins two poses a few steps apart; its measurement (the paper's exact identity,
 Vertigo's ``-p``, by default; or a small random transform with ``--no-perfect``) now and then lands

@@ -1,5 +1,6 @@
-"""Ring and RingCity with 1000 random outliers: the row of DESIGN.md's reference table where every
-published method fails, for each of our modes.
+"""Ring and RingCity + 1000 random outliers: each mode's RMSE beside the original implementations' (JSON).
+
+The row of DESIGN.md's reference table where every published method fails.
 
 DESIGN.md lists what the original implementations (Vertigo's SC and MM, RRR's 2012 code, run in
 batch) reach on 1000 random outliers from an independent generator; a faithful mode should land

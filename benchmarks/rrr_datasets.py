@@ -1,4 +1,4 @@
-"""RRR on the paper's real and Ring datasets: Bovisa-04/06, the 41 Bicocca variants, Ring, RingCity.
+"""RRR on the paper's real and Ring sets (Bovisa-04/06, 41 Bicocca variants, Ring, RingCity): errors (JSON).
 
 Every trial is one `evaluate` run (``--mode rrr --json FILE`` plus the dataset's RRR parameters,
 below), so each writes the same JSON record `evaluate --json` does (into ``--records DIR`` when

@@ -1,4 +1,4 @@
-"""RRR's time with the intra-test worker (``rrr.intra_worker``) as a ratio to without it, same run.
+"""RRR's time with the intra-test worker (``rrr.intra_worker``) as a ratio to without it, same run (JSON).
 
 The worker runs half of each batch of intra-cluster tests in a second process; the decisions must
 not change, so the run also checks that both end with the same decisions and RMSE. A dataset's

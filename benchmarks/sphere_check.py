@@ -1,4 +1,4 @@
-"""Sphere2500 (3D) with random outliers: each robust mode's RMSE against `gauss` on the outlier-free set.
+"""Sphere2500 (3D) + random outliers: each robust mode's RMSE against `gauss` outlier-free (JSON).
 
 Issue #5 asks for `sc`, `mm` and `dcs` within 10 % of `gauss` on the outlier-free Sphere2500
 (the same run). Every trial is one `evaluate` run (its JSON record); besides the modes with
