@@ -1,4 +1,4 @@
-"""RRR's released batch algorithm, for comparing the incremental `rrr` mode against on the real sets.
+"""RRR's released batch algorithm on the real sets: decisions and errors to compare `rrr` with (JSON).
 
 The RRR authors' code (github.com/ylatif/rrr, include/RRR.hpp and g2o_Interface.hpp, 2014) runs
 once over the whole graph; this is that algorithm, written here for GTSAM:
@@ -16,7 +16,7 @@ once over the whole graph; this is that algorithm, written here for GTSAM:
   (whole-graph chi2 and the links' summed chi2 each under its bound), drop the hypothesis with
   the largest chi2 over its bound and test again; the reject set empties when the good set grows.
 
-It is the reference the mode is compared with in the README ("RRR on the real sets"): which
+It is the reference the mode is compared with in docs/rrr.md ("The real sets: Bicocca and Bovisa"): which
 decisions are RRR's own, and where the incremental form differs. Prints JSON:
 
     {"trials": {"bovisa06": {"accepted": .., "loop_closures": .., "clusters": .., "solves": ..,

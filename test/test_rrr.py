@@ -571,7 +571,7 @@ def _reference_module():
 
 @pytest.mark.parametrize("offset, rejected", [(gtsam.Pose2(1.2, 0.6, 0.06), True), (gtsam.Pose2(0.05, 0.02, 0.002), False)])
 def test_the_batch_reference_decides_as_the_mode_on_the_small_world(offset, rejected):
-    # the README compares the mode with the released batch algorithm (benchmarks/rrr_reference.py)
+    # docs/rrr.md compares the mode with the released batch algorithm (benchmarks/rrr_reference.py)
     # on the real sets; on the world of the two tests above both must decide the same
     ds = world(110, A + B, F, offset)
     reference = _reference_module().ReferenceRRR(ds, window=3)

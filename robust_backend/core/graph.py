@@ -94,7 +94,7 @@ class BackendSettings:
     # the robust modes make (SC's switches, the poses they release) never do: Manhattan + 1000
     # random outliers, SC 1.97 m incremental -> 1.17 m after one such step (the batch optimum
     # 1.16 m). Most streams settle in 3-5 passes; an estimate the outliers bent far (Manhattan
-    # group 1000 seed 2, SC: 76 m incremental) takes ~17, wandering first (README, "Defaults").
+    # group 1000 seed 2, SC: 76 m incremental) takes ~17, wandering first (docs/isam2.md).
     final_relinearizations: int = 50
     final_tolerance: float = 1e-3
     # ... or when the objective changed by less than this share in a pass: a graph that outliers

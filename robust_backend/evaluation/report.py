@@ -186,7 +186,7 @@ def table_iii(stats: Mapping[str, Mapping[str, Cell]]) -> str:
 
 def table_mean_error(stats: Mapping[str, Mapping[str, Cell]]) -> str:
     """Table III again for the rows scored by the mean aligned error (the real sets): the
-    statistic the paper's numbers of those rows are (the Rawseeds get_ATE; README, Evaluation)."""
+    statistic the paper's numbers of those rows are (the Rawseeds get_ATE; docs/evaluation.md, Metrics)."""
     rows = [(g, m, c) for g in sorted(stats, key=_group_sort) for m, c in sorted(stats[g].items(),
             key=lambda kv: _mode_sort(kv[0])) if not math.isnan(c.mean_error[1])]
     if not rows:

@@ -130,7 +130,7 @@ SETTINGS_ARGUMENTS = ("update_every", "relinearize_threshold", "relinearize_skip
 
 
 def add_settings_arguments(p: argparse.ArgumentParser) -> None:
-    """--update-every ... --final-tolerance, defaults from BackendSettings (README, "Defaults")."""
+    """--update-every ... --final-tolerance, defaults from BackendSettings (docs/isam2.md)."""
     helps = {"update_every": "keyframes per iSAM2 update",
              "final_relinearizations": "at most this many full relinearisations at the end (0 = off)",
              "final_tolerance": "m; the final relinearisations stop when no keyframe moved more than this",
