@@ -4,7 +4,7 @@
 # [ro] = read-only: set it at startup (file or -p), a change needs a restart.
 /**/backend_node:
   ros__parameters:
-    # [ro] robust mode deciding loop closures (restart to change); dcs | gauss | mm | rrr | sc
+    # [ro] robust mode deciding loop closures (restart to change); consensus | dcs | gauss | mm | rrr | sc
     mode: "gauss"
     # [ro] 2 = SE(2) graph, 3 = SE(3); [2, 3]
     dim: 2
@@ -106,3 +106,16 @@
       final_restart: true
       # [ro] RRR: run half of a batch of intra tests in a second process (same verdicts; with joint_every > 1 they wait for the joint test and run there as one batch)
       intra_worker: true
+    consensus:
+      # [ro] consensus: chi2 quantile of every test (agree, pairwise, map)
+      quantile: 0.999
+      # [ro] consensus: a loop closure agreeing with the estimate within its covariance x this goes in
+      agree_scale: 4.0
+      # [ro] consensus: keyframes within which loop closures of one revisit are grouped
+      window: 10
+      # [ro] consensus: mutually consistent loop closures a set needs before the map test
+      min_support: 3
+      # [ro] consensus: a map path whose covariance trace exceeds the loop closure's x this is loose
+      loose_ratio: 25.0
+      # [ro] consensus: members a set needs to pass against a loose map path
+      loose_support: 6

@@ -441,18 +441,29 @@ def test_hostile_messages_leave_the_clean_map_in_every_mode(mode):
         assert taken, "the hostile draws hold well-formed loop closures (else this test checks nothing)"
     if taken:  # gauss takes every one; MM one its model cannot tell (chi2 under its switch point, e.g. 41 < 92)
         # the clean ring with only those hostile messages, in the same place of the stream
-        pairs = {(e.source, e.target) for e in taken}
+        taken_keys = {(e.source, e.target, round(e.stamp, 6)) for e in taken}
 
         def names_a_pair(m) -> bool:  # ids as the adapter reads them ("-0", "05" name keyframes 0 and 5)
-            try:
-                return (parse_id(m.header.frame_id), parse_id(m.child_frame_id)) in pairs
+            try:  # and the stamp: a second message naming the same pair may have been refused (duplicate)
+                stamp = round(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, 6)
+                return (parse_id(m.header.frame_id), parse_id(m.child_frame_id), stamp) in taken_keys
             except AdapterError:
                 return False
 
         only = [(is_lc, m) for is_lc, m in hostile if is_lc and names_a_pair(m)]
         half = len(clean) // 2
-        expected = position_rmse(_live_graph_run(mode, clean[:half] + only + clean[half:]).backend.poses(),
-                                 world.ground_truth)
+        alone = _live_graph_run(mode, clean[:half] + only + clean[half:]).backend
+        if mode == "gauss":
+            # the same graph: loop closures that wreck the ring leave several optima, and which one
+            # an incremental solve reaches depends on how the updates were cut (held hostile messages
+            # change that): the estimate must be as good an optimum of it as the clean run's
+            def accepted(b):
+                return sorted((lc.edge.source, lc.edge.target, round(lc.edge.stamp, 6)) for i, lc in b.loop_closures.items()
+                              if b.decisions[i].state is State.ACCEPTED)
+            assert accepted(live.backend) == accepted(alone)
+            assert live.backend.objective() <= 1.01 * alone.objective(), (live.backend.objective(), alone.objective())
+            return
+        expected = position_rmse(alone.poses(), world.ground_truth)
     else:
         expected = position_rmse(reference.poses(), world.ground_truth)
     assert rmse == pytest.approx(expected, rel=0.01), (rmse, expected, [(e.source, e.target) for e in taken])

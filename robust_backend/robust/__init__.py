@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Any, Callable, Dict, Mapping
 
 from .base import Decision, LoopClosure, RobustMode, Selection, State
+from .consensus import ConsensusMode
 from .dcs import DynamicCovarianceScalingMode
 from .gauss import GaussMode
 from .mm import MaxMixtureMode
@@ -16,6 +17,7 @@ MODES: Dict[str, Callable[..., RobustMode]] = {
     "mm": MaxMixtureMode,
     "dcs": DynamicCovarianceScalingMode,
     "rrr": RRRMode,
+    "consensus": ConsensusMode,
 }
 
 

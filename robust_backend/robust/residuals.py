@@ -99,6 +99,14 @@ class Residuals:
         self._cache_estimate, self._cache_chi2 = estimate, out
         return out
 
+    def chi2_rows(self, estimate: gtsam.Values, rows: List[int]) -> np.ndarray:
+        """chi^2 of some rows only: in SE(2) a slice of :meth:`chi2`, in SE(3) just those factors."""
+        if not rows:
+            return np.zeros(0)
+        if self.dim == 2:
+            return self.chi2(estimate)[rows]
+        return np.array([2.0 * self._factors[r].error(estimate) for r in rows])
+
     def _chi2_se2(self, estimate: gtsam.Values) -> np.ndarray:
         if self._arrays is None:
             self._arrays = (np.array(self._source), np.array(self._target), np.array(self._z), np.array(self._info))
