@@ -115,7 +115,9 @@
       window: 10
       # [ro] consensus: mutually consistent loop closures a set needs before the map test
       min_support: 3
-      # [ro] consensus: a map path whose covariance trace exceeds the loop closure's x this is loose
-      loose_ratio: 25.0
+      # [ro] consensus: the map is loose where it knows a relative position only to more than this many odometry steps
+      loose_steps: 5.0
       # [ro] consensus: members a set needs to pass against a loose map path
       loose_support: 6
+      # [ro] consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by
+      scale_prior_dof: 30.0

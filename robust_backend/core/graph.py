@@ -622,7 +622,7 @@ class Backend:
             self.rejected["solver_error"] += 1
             graph, values, keyframes, odometry = gtsam.NonlinearFactorGraph(), gtsam.Values(), 0, []
 
-        view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
+        view = self._view()
         try:
             selection = self.mode.select(new_lcs, view)
         except Exception as err:  # a mode's own solve (RRR) failed: its new loop closures are refused
@@ -635,6 +635,10 @@ class Backend:
         return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
                             time.perf_counter() - start, changed, self._faults_since(faults))
 
+    def _view(self) -> GraphView:
+        return GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe,
+                         self.isam.getFactorsUnsafe, self.isam.jointMarginalCovariance)
+
     def _finish_mode(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[List[UpdateReport], bool]:
         """End of a stream: apply what the mode still has to decide (RRR's open clusters), one
         selection per round, until it has nothing left (or MAX_FINISH_ROUNDS); the reports, and
@@ -646,7 +650,7 @@ class Backend:
                 self._mode_unfinished = True
                 return reports, True
             start = time.perf_counter()
-            view = GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe)
+            view = self._view()
             selection = self.mode.finish(view)
             if selection.empty():
                 if selection.more:  # a bounded slice that changed nothing: the next one

@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Collection, Dict, List, Mapping, Sequence
+from typing import Any, Callable, Collection, Dict, List, Mapping, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -70,12 +70,15 @@ class Selection:
 
 @dataclass
 class GraphView:
-    """Read-only facts a mode may need when it selects (RRR): the odometry and current estimate."""
+    """Read-only facts a mode may need when it selects (RRR): the odometry and current estimate;
+    (consensus) the graph's factors and iSAM2's joint marginal covariance of some keys."""
 
     odometry: Sequence[Edge]
     estimate: gtsam.Values
     loop_closures: Mapping[int, LoopClosure]
     newest_keyframe: int
+    factors: Optional[Callable[[], gtsam.NonlinearFactorGraph]] = None
+    joint_marginal: Optional[Callable[[List[int]], Any]] = None
 
 
 class RobustMode(abc.ABC):

@@ -26,8 +26,9 @@ Measurements and the designs tried: docs/consensus.md.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Set
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple
 
 import gtsam
 import numpy as np
@@ -37,7 +38,7 @@ from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
 from .chi2 import chi2_quantile
 from .map_path import MapPaths
-from .pairwise import Link, compose, consistent_set, cycle_chi2, logmap, odometry
+from .pairwise import Link, compose, oriented, consistent_set, cycle_chi2, logmap, odometry
 from .residuals import Residuals
 from .rrr import range_distance
 from .rrr_chain import OdometryChain
@@ -47,8 +48,9 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.agree_scale": 4.0,
     "consensus.window": 10,
     "consensus.min_support": 3,
-    "consensus.loose_ratio": 25.0,
+    "consensus.loose_steps": 5.0,
     "consensus.loose_support": 6,
+    "consensus.scale_prior_dof": 30.0,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
@@ -56,20 +58,27 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.agree_scale": "consensus: a loop closure agreeing with the estimate within its covariance x this goes in",
     "consensus.window": "consensus: keyframes within which loop closures of one revisit are grouped",
     "consensus.min_support": "consensus: mutually consistent loop closures a set needs before the map test",
-    "consensus.loose_ratio": "consensus: a map path whose covariance trace exceeds the loop closure's x this is loose",
+    "consensus.loose_steps": "consensus: the map is loose where it knows a relative position only to more than this many odometry steps",
     "consensus.loose_support": "consensus: members a set needs to pass against a loose map path",
+    "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
 }
 _VALIDATORS = {
     "consensus.quantile": lambda k, v: P.number(k, v, low=0.5, high=1.0, high_open=True),
     "consensus.agree_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True),
     "consensus.window": lambda k, v: int(P.number(k, v, low=0, high=1e6)),
     "consensus.min_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
-    "consensus.loose_ratio": lambda k, v: P.number(k, v, low=0.0),
+    "consensus.loose_steps": lambda k, v: P.number(k, v, low=0.0),
     "consensus.loose_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
+    "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
 }
 #: A group's newest this many pending loop closures are searched for a consistent set (pairs grow
 #: as its square; one revisit's run is shorter).
 MAX_GROUP = 40
+#: The variance factor's lower bound (a graph of few, exact loop closures shows almost none).
+SCALE_FLOOR = 0.1
+#: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
+#: tested alone by the innovation test (a marginal each: outliers metres off are left out first).
+PLAUSIBLE = 10.0
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
 
@@ -85,6 +94,7 @@ class Group:
     tried: int = 0  # size of the last set tested (a failed group is tested again when twice as big)
     best: Optional[List[int]] = None  # its largest consistent pending set (None: to be found again)
     accepted: Set[int] = field(default_factory=set)
+    provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
 
     def near(self, older: int, newer: int, window: int) -> bool:
         return range_distance(older, *self.older) <= window and range_distance(newer, *self.newer) <= window
@@ -105,10 +115,13 @@ class Stats:
     revoked_groups: int = 0
     revoked: int = 0
     expired: int = 0
+    marginals: int = 0  # iSAM2 joint marginals asked for the innovation test
+    singles: int = 0  # loop closures taken alone by the innovation test
 
 
 class ConsensusMode(RobustMode):
     name = "consensus"
+    final_restart = True  # a revoked group can leave iSAM2 in a bent optimum: also solve from odometry
 
     def __init__(self, dim: int, params: Mapping[str, Any] | None = None) -> None:
         super().__init__(dim, params)
@@ -130,11 +143,14 @@ class ConsensusMode(RobustMode):
         self._open: List[Group] = []  # groups within their window
         self._groups: List[Group] = []
         self._group_of: Dict[int, Group] = {}
-        self._pairs: Dict[tuple, bool] = {}
+        self._pairs: Dict[tuple, float] = {}  # cycle chi2 of a pair (at the stated covariances)
+        self._scale = 1.0  # the variance factor the accepted graph shows (_refresh_scale)
         self._in_graph: set = set()
         self._changed: set = set()
         self._version = 0  # accepted set changes: rejected ones are re-tested
         self._retested = 0
+        self._single_tested: Set[int] = set()
+        self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -150,23 +166,41 @@ class ConsensusMode(RobustMode):
     def select(self, new: Sequence[LoopClosure], view: GraphView) -> Selection:
         self._sync(view)
         self._waiting.extend(new)
-        return self._step(view.estimate, final=False)
+        return self._step(view, final=False)
 
     def finish(self, view: GraphView) -> Selection:
         """End of the stream: every window closes; what no set carries is rejected. Called again
         while it takes loop closures (each changes the estimate agree uses)."""
         self._sync(view)
-        selection = self._step(view.estimate, final=True)
+        selection = self._step(view, final=True)
         selection.more = bool(selection.add)
         return selection
 
     # ------------------------------------------------------------------ one step
-    def _step(self, estimate: gtsam.Values, final: bool) -> Selection:
-        self._register(estimate)
-        agreed = self._agree(estimate)
-        taken = self._sets()
+    def _step(self, view: GraphView, final: bool) -> Selection:
+        self._refresh_scale(view)
+        self._register(view.estimate)
+        agreed = self._agree(view.estimate)
+        taken = self._singles(view) + self._sets(view)
         self._expire(final and not (agreed or taken))
         return self._selection()
+
+    def _refresh_scale(self, view: GraphView) -> None:
+        """The variance factor of the graph (odometry and accepted loop closures): its chi2 over
+        its redundancy, with ``consensus.scale_prior_dof`` degrees of freedom at 1 (few loop
+        closures say little), within [SCALE_FLOOR, 1]. Every test compares its chi2 with the bound
+        times this: datasets state covariances far larger than their noise (the outlier-free
+        Manhattan optimum has chi2 / redundancy 0.023, City10000 0.016), and at the stated ones a
+        false loop closure between places metres apart passes."""
+        if view.factors is None:
+            return
+        try:
+            chi2 = 2.0 * view.factors().error(view.estimate)
+        except RuntimeError:
+            return
+        prior = self.config["consensus.scale_prior_dof"]
+        redundancy = self.dof * len(self._in_graph)
+        self._scale = min(1.0, max(SCALE_FLOOR, (chi2 + prior) / (redundancy + prior)))
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call."""
@@ -189,7 +223,7 @@ class ConsensusMode(RobustMode):
     def _add(self, lc: LoopClosure) -> None:
         e = lc.edge
         a, b = self.chain.ordinal[e.source], self.chain.ordinal[e.target]
-        self._links[lc.index] = Link(a, b, e.measurement, np.linalg.inv(np.asarray(e.information, dtype=float)))
+        self._links[lc.index] = oriented(Link(a, b, e.measurement, np.linalg.inv(np.asarray(e.information, dtype=float))))
         self.residuals.add(lc)
         self._state[lc.index] = State.PENDING
         self._pending[lc.index] = None
@@ -212,7 +246,7 @@ class ConsensusMode(RobustMode):
             self._retested = self._version
         rows = [self.residuals.row_of[i] for i in candidates]
         chi2 = self.residuals.chi2_rows(estimate, rows)
-        agreed = [i for i, x in zip(candidates, chi2) if x <= self.agree_bound]
+        agreed = [i for i, x in zip(candidates, chi2) if x <= self.agree_bound * self._scale]
         for index in agreed:
             self._accept(index)
         self.stats.agreed += len(agreed)
@@ -234,7 +268,7 @@ class ConsensusMode(RobustMode):
         self._open = still
 
     # ------------------------------------------------------------------ sets
-    def _sets(self) -> List[int]:
+    def _sets(self, view: GraphView) -> List[int]:
         """Open groups with a consistent set of enough support: what the map test passes goes in."""
         support = self.config["consensus.min_support"]
         taken: List[int] = []
@@ -248,7 +282,7 @@ class ConsensusMode(RobustMode):
                 continue
             g.tried = len(g.best)
             self.stats.sets_tested += 1
-            passed = self._map_test(g.best)
+            passed = self._map_test(g.best, view)
             if passed:
                 self.stats.sets_passed += 1
                 self.stats.by_sets += len(passed)
@@ -258,39 +292,126 @@ class ConsensusMode(RobustMode):
         return taken
 
     def _consistent(self, indices: List[int]) -> List[int]:
-        """The largest mutually consistent subset (each pair's cycle test done once). A pair agrees
-        when its cycle passes and is tight (covariance trace within ``consensus.loose_ratio``
-        times the two loop closures'): a loose cycle passes whatever the links say."""
+        """The largest mutually consistent subset (each pair's cycle test done once; the links of a
+        group are near each other at both ends, so their cycles are short)."""
         def agree(i: int, j: int) -> bool:
             key = (i, j) if i < j else (j, i)
             hit = self._pairs.get(key)
             if hit is None:
-                li, lj = self._links[i], self._links[j]
-                chi2, spread = cycle_chi2(self.chain, li, lj)
-                tight = spread <= self.config["consensus.loose_ratio"] * (np.trace(li.covariance) + np.trace(lj.covariance))
-                hit = self._pairs[key] = chi2 <= self.single_bound and tight
-            return hit
+                hit = self._pairs[key] = cycle_chi2(self.chain, self._links[i], self._links[j])[0]
+            return hit <= self.single_bound * self._scale
         return consistent_set(indices, agree)
 
-    def _map_test(self, members: List[int]) -> List[int]:
-        """The members that agree with the map's relative pose of their keyframes, when they are
-        enough for how loose it is; conflicting groups with less support are left out in turn
-        (and revoked when that lets the set pass). Empty: the set does not go in."""
-        excluded: Set[int] = set()
+    def _map_test(self, members: List[int], view: GraphView) -> List[int]:
+        """The set through the innovation test, with ``consensus.loose_support`` members needed
+        where the map is loose; failing, it may still win a conflict (:meth:`_conflict`). Empty:
+        the set does not go in."""
+        passed, loose = self._innovation(members, view)
+        if len(passed) >= self.config["consensus.loose_support" if loose else "consensus.min_support"]:
+            for index in passed:
+                self._group_of[index].provisional = self._group_of[index].provisional or loose
+            return passed
+        return self._conflict(members)
+
+    def _innovation(self, members: List[int], view: GraphView) -> Tuple[List[int], bool]:
+        """The members that agree with the estimate within their covariance plus iSAM2's marginal
+        covariance of the relative pose of their keyframes (the chi2 a loop closure would add to
+        the graph, to first order), and whether that marginal is loose: its translation standard
+        deviation, at the graph's variance factor, above ``consensus.loose_steps`` odometry steps
+        (the map cannot tell a false loop closure between places that far apart from a true one)."""
+        rep = self._links[members[len(members) // 2]]
+        relative = self._relative_covariance(rep, view)
+        if relative is None:  # no marginal (a solver fault): the least uncertain path's, an upper bound
+            relative = self.paths.relative(rep.source, rep.target)[1]
+        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        passed = []
+        for index in members:
+            link = self._links[index]
+            predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
+            error = logmap(link.measurement.between(predicted))
+            if float(error @ np.linalg.solve(link.covariance + relative, error)) <= self.single_bound * self._scale:
+                passed.append(index)
+        return passed, self._loose(relative)
+
+    def _loose(self, covariance: np.ndarray) -> bool:
+        """A relative pose's translation standard deviation, at the graph's variance factor, above
+        ``consensus.loose_steps`` odometry steps."""
+        rows = slice(0, 2) if self.dim == 2 else slice(3, 6)
+        spread = math.sqrt(self._scale * max(0.0, float(np.linalg.eigvalsh(covariance[rows, rows])[-1])))
+        return spread > self.config["consensus.loose_steps"] * self._step_length()
+
+    def _singles(self, view: GraphView) -> List[int]:
+        """Pending loop closures the estimate nearly agrees with (chi2 within PLAUSIBLE times the
+        agree bound), each through the innovation test once, taken where the map is tight: a
+        loop closure alone closing a long loop (Manhattan 327 -> 2907) that random, local and
+        group outliers, metres off, never come near."""
+        todo = [i for i in self._pending if i not in self._single_tested]
+        if not todo:
+            return []
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
+        taken = []
+        for index, x in zip(todo, chi2):
+            self._single_tested.add(index)
+            if x > PLAUSIBLE * self.agree_bound * self._scale:
+                continue
+            passed, loose = self._innovation([index], view)
+            if passed and not loose:
+                self._accept(index)
+                taken.append(index)
+        self.stats.singles += len(taken)
+        return taken
+
+    def _step_length(self) -> float:
+        """Median translation of one odometry edge (the unit of consensus.loose_steps)."""
+        n = len(self.chain.dead_reckoning)
+        if self._steps[0] != n:
+            dr = self.chain.dead_reckoning
+            lengths = [np.linalg.norm(dr[k - 1].between(dr[k]).translation()) for k in range(max(1, n - 1000), n)]
+            self._steps = (n, float(np.median(lengths)) if lengths else 1.0)
+        return max(self._steps[1], 1e-6)
+
+    def _relative_covariance(self, link: Link, view: GraphView) -> Optional[np.ndarray]:
+        """iSAM2's marginal covariance of the relative pose link.source -> link.target (in the
+        target's frame); None when it fails."""
+        if view.joint_marginal is None:
+            return None
+        ka, kb = self.chain.keys[link.source], self.chain.keys[link.target]
+        try:
+            joint = view.joint_marginal([ka, kb])
+        except RuntimeError:
+            return None
+        self.stats.marginals += 1
+        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        to_target = -read(ka).between(read(kb)).inverse().AdjointMap()  # d(xa^-1 xb) / d xa
+        aa, ab, bb = joint.at(ka, ka), joint.at(ka, kb), joint.at(kb, kb)
+        return to_target @ aa @ to_target.T + to_target @ ab + ab.T @ to_target.T + bb
+
+    def _conflict(self, members: List[int]) -> List[int]:
+        """A set the map rejects, tried against the least uncertain path with the provisional
+        groups on it (accepted on a loose test) left out in turn, weakest first; when it then
+        passes and its support (its members and the accepted loop closures of the groups on the
+        path it passed along) is larger than each left out group's, those are revoked."""
+        excluded: List[int] = []
         rep = self._links[members[len(members) // 2]]
         for _ in range(MAX_CONFLICTS + 1):
-            pose, covariance, groups = self.paths.relative(rep.source, rep.target, excluded)
-            passed = [i for i in members if self._against(self._links[i], rep, pose, covariance) <= self.single_bound]
-            loose = np.trace(covariance) > self.config["consensus.loose_ratio"] * np.trace(rep.covariance)
+            pose, covariance, groups = self.paths.relative(rep.source, rep.target, set(excluded))
+            passed = [i for i in members
+                      if self._against(self._links[i], rep, pose, covariance) <= self.single_bound * self._scale]
+            loose = self._loose(covariance)
             need = self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
-            if len(passed) >= need:
+            if excluded and len(passed) >= need:
+                support = len(passed) + sum(len(self._groups[gid].accepted) for gid in groups)
+                if any(len(self._groups[gid].accepted) >= support for gid in excluded):
+                    return []
                 for gid in excluded:
                     self._revoke(self._groups[gid])
+                for index in passed:
+                    self._group_of[index].provisional = self._group_of[index].provisional or loose
                 return passed
-            weaker = [gid for gid in groups if gid not in excluded and len(self._groups[gid].accepted) < len(members)]
-            if not weaker:
+            rest = [gid for gid in groups if gid not in excluded and self._groups[gid].provisional]
+            if not rest:
                 return []
-            excluded.add(min(weaker, key=lambda gid: len(self._groups[gid].accepted)))
+            excluded.append(min(rest, key=lambda gid: len(self._groups[gid].accepted)))
         return []
 
     def _against(self, link: Link, rep: Link, pose, covariance: np.ndarray) -> float:
@@ -304,6 +425,7 @@ class ConsensusMode(RobustMode):
     def _revoke(self, group: Group) -> None:
         """A group that lost a conflict: its loop closures leave the graph (rejected)."""
         self.stats.revoked_groups += 1
+        group.provisional = False
         self.stats.revoked += len(group.accepted)
         for index in list(group.accepted):
             self._reject(index)

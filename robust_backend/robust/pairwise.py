@@ -30,6 +30,15 @@ class Link:
     covariance: np.ndarray
 
 
+def oriented(link: Link) -> Link:
+    """The link from its older keyframe to its newer one (the inverse measurement, its noise moved
+    to the other end), so that two links of one revisit pair end with end in a cycle."""
+    if link.source <= link.target:
+        return link
+    ad = link.measurement.AdjointMap()
+    return Link(link.target, link.source, link.measurement.inverse(), ad @ link.covariance @ ad.T)
+
+
 def logmap(pose: Pose) -> np.ndarray:
     return gtsam.Pose2.Logmap(pose) if isinstance(pose, gtsam.Pose2) else gtsam.Pose3.Logmap(pose)
 
@@ -69,18 +78,26 @@ def cycle_chi2(chain: OdometryChain, c1: Link, c2: Link) -> Tuple[float, float]:
 
 
 def consistent_set(items: Sequence[int], agree: Callable[[int, int], bool]) -> List[int]:
-    """The largest mutually consistent subset of ``items`` a greedy clique search finds: the
-    pairwise graph's vertices by degree, each kept when it agrees with all kept before it. Exact
-    maximum clique is exponential; the groups here are small and a true revisit's links agree
-    with one another, so greedy by degree finds it."""
+    """The largest mutually consistent subset of ``items`` a greedy clique search finds: from each
+    item in turn, its neighbours by degree, each kept when it agrees with all kept before it; the
+    largest of these cliques (ties: the first). Exact maximum clique is exponential; groups are
+    small (MAX_GROUP), so n greedy passes are cheap, and they find a revisit's run even when a
+    parallel group of outliers agrees with some of its members."""
     n = len(items)
     ok = np.eye(n, dtype=bool)
     for a in range(n):
         for b in range(a + 1, n):
             ok[a, b] = ok[b, a] = agree(items[a], items[b])
-    order = sorted(range(n), key=lambda a: (-int(ok[a].sum()), a))
-    kept: List[int] = []
-    for a in order:
-        if all(ok[a, k] for k in kept):
-            kept.append(a)
-    return [items[a] for a in sorted(kept)]
+    degree = ok.sum(axis=1)
+    best: List[int] = []
+    for start in sorted(range(n), key=lambda a: (-int(degree[a]), a)):
+        if degree[start] <= len(best):
+            break  # no clique through it can be larger
+        kept = [start]
+        member = ok[start].copy()
+        for a in sorted(np.flatnonzero(member), key=lambda a: (-int(degree[a]), a)):
+            if a != start and all(ok[a, k] for k in kept):
+                kept.append(a)
+        if len(kept) > len(best):
+            best = kept
+    return [items[a] for a in sorted(best)]
