@@ -389,8 +389,7 @@ class ConsensusMode(RobustMode):
     def _conflict(self, members: List[int]) -> List[int]:
         """A set the map rejects, tried against the least uncertain path with the provisional
         groups on it (accepted on a loose test) left out in turn, weakest first; when it then
-        passes and its support (its members and the accepted loop closures of the groups on the
-        path it passed along) is larger than each left out group's, those are revoked."""
+        passes with more members than each left out group has, those are revoked."""
         excluded: List[int] = []
         rep = self._links[members[len(members) // 2]]
         for _ in range(MAX_CONFLICTS + 1):
@@ -400,8 +399,7 @@ class ConsensusMode(RobustMode):
             loose = self._loose(covariance)
             need = self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
             if excluded and len(passed) >= need:
-                support = len(passed) + sum(len(self._groups[gid].accepted) for gid in groups)
-                if any(len(self._groups[gid].accepted) >= support for gid in excluded):
+                if any(len(self._groups[gid].accepted) >= len(passed) for gid in excluded):
                     return []
                 for gid in excluded:
                     self._revoke(self._groups[gid])
