@@ -3,8 +3,8 @@
 Threads (see docs/node.md):
 * executor threads (a MultiThreadedExecutor): the two subscriptions and the diagnostics timer
   in one mutually exclusive group, the services in another. A subscription callback only
-  converts the message (msg_adapters) and appends it to the inbox, so a burst never waits for
-  an iSAM2 update and DDS is always drained;
+  converts what waits in both edge readers (msg_adapters) and appends it to the inbox, merged by
+  stamp, so a burst never waits for an iSAM2 update and DDS is always drained;
 * one worker thread owning the Backend: it drains the inbox into :class:`LiveGraph` (validation,
   hold buffer), folds settled groups into iSAM2 one at a time, and publishes what changed.
   ``_lock`` guards the Backend against the services (~/save, ~/reset), which run between updates.
@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import heapq
 import os
 import signal
 import sys
 import threading
 import time
 from collections import Counter
-from typing import Any, Deque, Dict, List, Optional, Tuple
+from typing import Any, Deque, Dict, Iterable, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -52,7 +53,7 @@ RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "ho
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
-DRAIN_BATCH = 1000  # edges a subscription callback takes from its reader at most (then the other topic's turn)
+DRAIN_BATCH = 1000  # edges a subscription callback takes from each edge reader at most
 DECISIONS_DEPTH = 10000  # keep-last depth of the decision topics when the inputs keep all (qos_depth 0)
 SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
 WORKER_GRACE = 1.0  # s after SIGINT / SIGTERM for the worker to come back before main() leaves it behind
@@ -70,10 +71,13 @@ class Inbox:
         self._items: Deque[Tuple[float, Edge]] = collections.deque()
         self._ready = threading.Condition()
 
-    def put(self, arrival: float, edge: Edge) -> None:
+    def put_all(self, items: Iterable[Tuple[float, Edge]]) -> None:
+        """Append (arrival, edge) items in their order, under one lock."""
         with self._ready:
-            self._items.append((arrival, edge))
-            self._ready.notify()
+            n = len(self._items)
+            self._items.extend(items)
+            if len(self._items) > n:
+                self._ready.notify()
 
     def take(self, timeout: float) -> List[Tuple[float, Edge]]:
         """Everything queued, waiting up to ``timeout`` s for the first item."""
@@ -226,23 +230,36 @@ class BackendNode(Node):
 
     # ----------------------------------------------------------- intake
     def _receive_burst(self, msg: Odometry, kind: EdgeKind) -> None:
-        """Subscription callback: this message, then up to DRAIN_BATCH more already waiting in the
-        reader, taken directly (the executor's round trip per message, a wait set each, is most of
-        the cost of a backlog: Bovisa-04's 11589 edges in a burst took minutes to come in)."""
-        self._receive(msg, kind)
-        sub = self._edge_subscriptions.get(kind)
-        for _ in range(DRAIN_BATCH if sub is not None else 0):
-            try:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-            except Exception:  # the subscription is going away (shutdown): the executor owns the rest
-                return
-            if taken is None:
-                return
-            self._receive(taken[0], kind)
+        """Subscription callback of either edge topic: this message, then what is already waiting in
+        *both* readers (up to DRAIN_BATCH each, taken directly: the executor's round trip per
+        message, a wait set each, is most of the cost of a backlog), queued merged by (stamp,
+        odometry before loop closure). Why both, and merged: draining only its own reader let
+        odometry run ~1000 messages ahead of the sparse loop closures, and with a short
+        reorder_window the graph folded groups before their loop closures came (Bovisa-04: 5 of 197
+        decisions unlike offline). heapq.merge only ever takes the head of a list, so each topic's
+        own order is kept whatever its stamps; a backlog reaches the worker in delivery order. Each
+        edge keeps its own arrival time (when it was converted): LiveGraph tells a dead end from a
+        stalled chain by comparing odometry arrivals, so a burst must not share one."""
+        batches: Dict[EdgeKind, List[Tuple[float, Edge]]] = {k: [] for k in (EdgeKind.ODOMETRY,
+                                                                             EdgeKind.LOOP_CLOSURE)}
+        self._convert(msg, kind, batches[kind])
+        for k, sub in self._edge_subscriptions.items():
+            for _ in range(DRAIN_BATCH):
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception:  # the subscription is going away (shutdown): the executor owns the rest
+                    break
+                if taken is None:
+                    break
+                self._convert(taken[0], k, batches[k])
+        merged = heapq.merge(batches[EdgeKind.ODOMETRY], batches[EdgeKind.LOOP_CLOSURE],
+                             key=lambda item: (item[1].stamp, item[1].kind is EdgeKind.LOOP_CLOSURE))
+        self.inbox.put_all(merged)
 
-    def _receive(self, msg: Odometry, kind: EdgeKind) -> None:
-        """Subscription callback: convert and hand over; a bad message is one warning and a counter."""
+    def _convert(self, msg: Odometry, kind: EdgeKind, out: List[Tuple[float, Edge]]) -> None:
+        """Convert and append (arrival, edge) to ``out``; a bad message is one warning and a counter
+        (never raises)."""
         try:
             edge = odometry_to_edge(msg, self.dim, kind)
         except AdapterError as err:
@@ -254,7 +271,7 @@ class BackendNode(Node):
             self._count("bad_message")
             self.get_logger().warning(f"refused {kind.value} message: {type(err).__name__}: {err} [bad_message]")
             return
-        self.inbox.put(time.monotonic(), edge)
+        out.append((time.monotonic(), edge))
 
     def _count(self, reason: str) -> None:
         with self._stats_lock:

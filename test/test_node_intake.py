@@ -1,0 +1,94 @@
+"""The node's intake callback without DDS: a burst callback drains both edge readers and queues
+the edges merged by (stamp, odometry first), each topic's own order kept, bad messages refused."""
+from __future__ import annotations
+
+import logging
+import time
+import types
+from collections import Counter
+from typing import List
+
+import gtsam
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from msg_adapters.edges import edge_to_odometry  # noqa: E402
+from msg_adapters.types import rclpy_types  # noqa: E402
+from robust_backend.core.edges import Edge, EdgeKind  # noqa: E402
+from robust_backend.live import node as N  # noqa: E402
+
+
+class FakeReader:
+    """What _receive_burst uses of an rclpy Subscription: handle (a context manager) with take_message."""
+
+    def __init__(self, messages: List) -> None:
+        self.messages = list(messages)
+        self.msg_type, self.raw, self.handle = object, False, self
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def take_message(self, msg_type, raw):
+        return (self.messages.pop(0), None) if self.messages else None
+
+
+def _msg(source: int, target: int, stamp: float, kind: EdgeKind):
+    edge = Edge(source, target, gtsam.Pose2(1.0, 0.0, 0.0), np.eye(3), kind, stamp)
+    return edge_to_odometry(edge, rclpy_types())
+
+
+def _fake_node(odometry: List, loops: List):
+    fake = types.SimpleNamespace(dim=2, counters=Counter(), inbox=N.Inbox(),
+                                 _edge_subscriptions={EdgeKind.ODOMETRY: FakeReader(odometry),
+                                                      EdgeKind.LOOP_CLOSURE: FakeReader(loops)})
+    fake.get_logger = lambda: logging.getLogger("test_node_intake")
+    fake._count = lambda reason: fake.counters.update([reason])
+    fake._convert = types.MethodType(N.BackendNode._convert, fake)
+    return fake
+
+
+def _queued(fake):
+    return [(e.kind is EdgeKind.LOOP_CLOSURE, e.source, e.target) for _, e in fake.inbox.take(0.0)]
+
+
+def test_a_burst_drains_both_readers_merged_by_stamp_odometry_first():
+    odometry = [_msg(k, k + 1, 0.1 * (k + 1), EdgeKind.ODOMETRY) for k in range(1, 6)]
+    loops = [_msg(0, 2, 0.2, EdgeKind.LOOP_CLOSURE), _msg(1, 4, 0.4, EdgeKind.LOOP_CLOSURE),
+             _msg(0, 4, 0.4, EdgeKind.LOOP_CLOSURE)]
+    fake = _fake_node(odometry, loops)
+    first = _msg(0, 1, 0.1, EdgeKind.ODOMETRY)  # the one the executor took
+    N.BackendNode._receive_burst(fake, first, EdgeKind.ODOMETRY)
+    items = fake.inbox.take(0.0)
+    odometry_arrivals = [t for t, e in items if e.kind is EdgeKind.ODOMETRY]
+    assert odometry_arrivals == sorted(set(odometry_arrivals))  # each its own arrival (LiveGraph compares them)
+    fake.inbox.unget(items)
+    assert _queued(fake) == [(False, 0, 1), (False, 1, 2), (True, 0, 2), (False, 2, 3), (False, 3, 4),
+                             (True, 1, 4), (True, 0, 4), (False, 4, 5), (False, 5, 6)]
+
+
+def test_each_topic_keeps_its_order_and_a_bad_message_is_refused():
+    odometry = [_msg(1, 2, 0.5, EdgeKind.ODOMETRY), _msg(2, 3, 0.3, EdgeKind.ODOMETRY)]  # stamps out of order
+    bad = _msg(0, 3, 0.4, EdgeKind.LOOP_CLOSURE)
+    bad.header.frame_id = "not an id"
+    loops = [bad, _msg(0, 3, 0.3, EdgeKind.LOOP_CLOSURE)]
+    fake = _fake_node(odometry, loops)
+    N.BackendNode._receive_burst(fake, _msg(0, 1, 0.1, EdgeKind.ODOMETRY), EdgeKind.ODOMETRY)
+    assert _queued(fake) == [(False, 0, 1), (True, 0, 3), (False, 1, 2), (False, 2, 3)]
+    assert sum(fake.counters.values()) == 1
+
+
+def test_a_burst_takes_at_most_drain_batch_from_each_reader(monkeypatch):
+    monkeypatch.setattr(N, "DRAIN_BATCH", 3)
+    odometry = [_msg(k, k + 1, float(k + 1), EdgeKind.ODOMETRY) for k in range(1, 10)]
+    loops = [_msg(0, k, float(k), EdgeKind.LOOP_CLOSURE) for k in range(2, 8)]
+    fake = _fake_node(odometry, loops)
+    N.BackendNode._receive_burst(fake, _msg(0, 1, 1.0, EdgeKind.LOOP_CLOSURE), EdgeKind.LOOP_CLOSURE)
+    queued = _queued(fake)
+    assert sum(1 for lc, *_ in queued if not lc) == 3 and sum(1 for lc, *_ in queued if lc) == 4
+    assert len(fake._edge_subscriptions[EdgeKind.ODOMETRY].messages) == 6
+
