@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional
 
 from ..core.edges import EdgeKind, Pose
 from ..core.graph import Backend, BackendSettings
@@ -54,6 +54,7 @@ class TrialOutput:
     poses: Dict[int, Pose]
     backend: Backend
     accepted: Dict[int, bool]  # per stream loop-closure ordinal (one the backend refused: False)
+    update_seconds: List[float] = field(default_factory=list)  # each iSAM2 update's time, in order
 
 
 def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Mapping[str, Any] | None = None,
@@ -116,4 +117,4 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
         final_passes=backend.final_passes, ate_mean_m=ate_mean,
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
-    return TrialOutput(result, poses, backend, {k: k in accepted for k in weights})
+    return TrialOutput(result, poses, backend, {k: k in accepted for k in weights}, [r.seconds for r in reports])

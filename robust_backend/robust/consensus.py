@@ -26,6 +26,7 @@ Measurements and the designs tried: docs/consensus.md.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple
@@ -150,6 +151,7 @@ class ConsensusMode(RobustMode):
         self._version = 0  # accepted set changes: rejected ones are re-tested
         self._retested = 0
         self._single_tested: Set[int] = set()
+        self._touched: tuple = (-1, [])  # (version, sorted ordinals touched by accepted loop closures)
         self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
 
     # ------------------------------------------------------------------ interface
@@ -239,18 +241,54 @@ class ConsensusMode(RobustMode):
 
     # ------------------------------------------------------------------ agree
     def _agree(self, estimate: gtsam.Values) -> List[int]:
-        """Pending (and, after the accepted set changed, rejected) loop closures the estimate agrees with."""
+        """Pending (and, after the accepted set changed, rejected) loop closures the estimate agrees
+        with: chi2 within the bound at ``consensus.agree_scale`` times their covariance; for one
+        spanning more than 2 ``consensus.window`` keyframes (a revisit), plus the odometry's
+        covariance from the newest keyframe such an accepted one touched, when that is at most 2
+        windows before its newer one (the head of a revisit's run is dead reckoning since the
+        run's last loop closure went in, an update ago; short loops, where local outliers are,
+        never get it)."""
         candidates = list(self._pending)
         if self._retested != self._version and self._rejected:
             candidates += list(self._rejected)
             self._retested = self._version
         rows = [self.residuals.row_of[i] for i in candidates]
         chi2 = self.residuals.chi2_rows(estimate, rows)
-        agreed = [i for i, x in zip(candidates, chi2) if x <= self.agree_bound * self._scale]
+        touched = self._touched_ordinals()
+        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        scale = self.config["consensus.agree_scale"]
+        agreed = []
+        for index, x in zip(candidates, chi2):
+            if x <= self.agree_bound * self._scale:
+                agreed.append(index)
+                continue
+            if x > PLAUSIBLE * self.agree_bound * self._scale:
+                continue
+            link = self._links[index]
+            reach = 2 * self.config["consensus.window"]
+            k = bisect.bisect_right(touched, link.target) - 1
+            if link.target - link.source <= reach or k < 0 or not 0 < link.target - touched[k] <= reach:
+                continue
+            head = odometry(self.chain, touched[k], link.target)[1]
+            predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
+            error = logmap(link.measurement.between(predicted))
+            if float(error @ np.linalg.solve(scale * link.covariance + head, error)) <= self.single_bound * self._scale:
+                agreed.append(index)
         for index in agreed:
             self._accept(index)
         self.stats.agreed += len(agreed)
         return agreed
+
+    def _touched_ordinals(self) -> List[int]:
+        """Sorted keyframe ordinals the accepted revisits (spanning more than 2 windows) touch,
+        rebuilt when the accepted set changed."""
+        if self._touched[0] != self._version:
+            reach = 2 * self.config["consensus.window"]
+            ends = {end for i, s in self._state.items() if s is State.ACCEPTED
+                    and self._links[i].target - self._links[i].source > reach
+                    for end in (self._links[i].source, self._links[i].target)}
+            self._touched = (self._version, sorted(ends))
+        return self._touched[1]
 
     def _expire(self, everything: bool) -> None:
         """Groups whose window the stream has passed (all: ``everything``): their pending are rejected."""

@@ -1,0 +1,166 @@
+"""The `consensus` mode: its pieces against GTSAM (the cycle test, the relative marginal), and its
+promise on the embedded worlds (no ../shared needed): a false loop closure never enters iSAM2,
+and the estimate is that of the outlier-free stream."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from test_robust_modes import FALSE, REVISIT, run as run_square
+from robust_backend.core.graph import Backend, BackendSettings
+from robust_backend.datasets import synthetic
+from robust_backend.datasets.outliers import inject
+from robust_backend.datasets.stream import robot_stream
+from robust_backend.evaluation.metrics import position_rmse
+from robust_backend.robust import State, make_mode
+from robust_backend.robust.base import pose_key
+from robust_backend.robust.pairwise import Link, consistent_set, cycle_chi2, oriented
+from robust_backend.robust.rrr_chain import OdometryChain
+
+
+def _run_world(name: str, outliers: int = 0, policy: str = "random", seed: int = 1, mode: str = "consensus"):
+    """The world (with outliers) through a Backend; every loop closure index a selection ever added."""
+    world = synthetic.generate(name)
+    if outliers:
+        world = inject(world, outliers, policy, seed=seed)
+    stream = robot_stream(world)
+    backend = Backend(make_mode(mode, 2, {}), BackendSettings(dim=2))
+    added = set()
+    for hook in ("select", "finish"):
+        original = getattr(backend.mode, hook)
+
+        def recorded(*args, _original=original):
+            selection = _original(*args)
+            added.update(selection.add)
+            return selection
+        setattr(backend.mode, hook, recorded)
+    backend.run(stream.edges)
+    return backend, stream, position_rmse(backend.poses(), world.ground_truth), added
+
+
+def _false_indices(backend, stream):
+    """Backend loop-closure indices of the stream's false loop closures (both count in arrival order)."""
+    order = sorted(backend.loop_closures)
+    return {order[k] for k in stream.false_loop_closure_ordinals}
+
+
+@pytest.fixture(scope="module")
+def clean_rmse():
+    return {name: _run_world(name, mode="gauss")[2] for name in ("synthetic_ring", "synthetic_grid")}
+
+
+@pytest.mark.parametrize("policy", ["random", "local", "group", "localgroup"])
+@pytest.mark.parametrize("name", ["synthetic_ring", "synthetic_grid"])
+def test_no_false_loop_closure_enters_the_graph(name, policy, clean_rmse):
+    backend, stream, rmse, added = _run_world(name, 100, policy)
+    false = _false_indices(backend, stream)
+    assert len(false) == 100
+    entered = added & false
+    if policy == "random":  # isolated and metres off: the map refutes each
+        assert not entered, f"false loop closures put into iSAM2: {sorted(entered)[:10]}"
+    if policy in ("random", "group"):
+        # a group of ten parallel false ones can pass where the map is loose (provisional), and must
+        # then be revoked by the revisit it contradicts: none is left in the graph
+        assert not (false & set(i for i in backend.loop_closures if backend.in_graph(i)))
+    # a local false one between keyframes that are in fact a few metres apart can be within the
+    # noise the graph shows of the true relative pose: taken (synthetic_grid: 1 of 100 local,
+    # 4 of 100 local-group; docs/consensus.md), it costs some accuracy, never the map
+    bound = 1.25 if (name, policy) in {("synthetic_grid", "local"), ("synthetic_grid", "localgroup")} else 1.05
+    assert rmse <= bound * clean_rmse[name], (rmse, clean_rmse[name])
+    assert len(backend.poses()) == len(synthetic.generate(name).ground_truth)
+    if policy in ("random", "group"):
+        for index in false:
+            assert backend.decisions[index].state is State.REJECTED
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_square_world_keeps_the_true_and_rejects_the_false(dim):
+    backend, false, rmse = run_square("consensus", dim=dim)
+    assert len(backend.decisions) == REVISIT + len(FALSE)
+    for index, decision in backend.decisions.items():
+        assert decision.accepted == (index not in false), (index, decision)
+    assert rmse < 0.3
+
+
+def test_relative_covariance_is_the_graphs_marginal():
+    """The innovation test's covariance of a relative pose (iSAM2's joint marginal moved into the
+    target's frame) equals the one gtsam.Marginals gives on the same graph, propagated exactly."""
+    backend, _, _, _ = _run_world("synthetic_grid")
+    mode = backend.mode
+    graph = gtsam.NonlinearFactorGraph()
+    factors = backend.isam.getFactorsUnsafe()
+    for slot in range(factors.size()):
+        if factors.exists(slot):
+            graph.add(factors.at(slot))
+    estimate = backend.isam.calculateEstimate()
+    marginals = gtsam.Marginals(graph, estimate)
+    view = backend._view()
+    for a, b in [(10, 400), (200, 1300), (5, 6)]:
+        link = Link(a, b, gtsam.Pose2(), np.eye(3))
+        ours = mode._relative_covariance(link, view)
+        ka, kb = mode.chain.keys[a], mode.chain.keys[b]
+        keys = gtsam.KeyVector()
+        keys.append(ka)
+        keys.append(kb)
+        joint = marginals.jointMarginalCovariance(keys)
+        xa, xb = estimate.atPose2(ka), estimate.atPose2(kb)
+        # numeric: the relative pose's tangent as a function of both poses' tangents
+        jac = np.zeros((3, 6))
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = 1e-6
+            pa, pb = xa.retract(d[:3]), xb.retract(d[3:])
+            jac[:, i] = gtsam.Pose2.Logmap(xa.between(xb).between(pa.between(pb))) / 1e-6
+        full = np.block([[joint.at(ka, ka), joint.at(ka, kb)], [joint.at(kb, ka), joint.at(kb, kb)]])
+        expected = jac @ full @ jac.T
+        assert np.allclose(ours, expected, rtol=1e-3, atol=1e-9), (a, b, ours, expected)
+
+
+def _straight_chain(n: int, sigma: float) -> OdometryChain:
+    from robust_backend.core.edges import Edge, EdgeKind
+
+    chain = OdometryChain(2, {"rrr.chi2_quantile": 0.999})
+    info = np.diag([1 / sigma ** 2] * 3)
+    for k in range(n - 1):
+        chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    return chain
+
+
+def test_cycle_test_tells_a_revisit_from_a_false_pair():
+    """Two loop closures of one revisit (the second segment driven over the first, 30 m on) close
+    a cycle with the odometry; a loop closure claiming the same place 3 m off does not."""
+    chain = _straight_chain(60, 0.01)
+    cov = np.diag([0.01 ** 2] * 3)
+    first = Link(10, 40, gtsam.Pose2(30.0, 0.0, 0.0), cov)
+    second = Link(12, 42, gtsam.Pose2(30.0, 0.0, 0.0), cov)
+    wrong = Link(14, 44, gtsam.Pose2(27.0, 0.0, 0.0), cov)
+    assert cycle_chi2(chain, first, second)[0] < 1.0
+    assert cycle_chi2(chain, first, wrong)[0] > 1000.0
+    # the same link read backwards (newer -> older) is the same cycle once oriented
+    backwards = Link(42, 12, gtsam.Pose2(-30.0, 0.0, 0.0), cov)
+    assert oriented(backwards).source == 12
+    assert cycle_chi2(chain, first, oriented(backwards))[0] == pytest.approx(cycle_chi2(chain, first, second)[0], abs=1e-6)
+
+
+def test_consistent_set_finds_the_run_beside_a_parallel_group():
+    """Six links that agree with one another, four others that agree among themselves and with two
+    of the six: the six are the largest consistent set."""
+    run = list(range(6))
+    group = [10, 11, 12, 13]
+    agree_pairs = {frozenset(p) for p in [(a, b) for a in run for b in run if a < b]}
+    agree_pairs |= {frozenset(p) for p in [(a, b) for a in group for b in group if a < b]}
+    agree_pairs |= {frozenset((10, 0)), frozenset((10, 1)), frozenset((11, 0)), frozenset((11, 1))}
+    found = consistent_set(run + group, lambda i, j: frozenset((i, j)) in agree_pairs)
+    assert found == run
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"consensus.windw": 3}, "unknown parameter 'consensus.windw'"),
+    ({"consensus.quantile": 1.0}, "consensus.quantile: must be < 1.0"),
+    ({"consensus.min_support": 0}, "consensus.min_support: must be >= 1"),
+    ({"consensus.agree_scale": "x"}, "expected a number"),
+])
+def test_bad_parameters_are_clear_errors(params, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        make_mode("consensus", 2, params)
