@@ -72,6 +72,9 @@ _VALIDATORS = {
     "consensus.loose_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
 }
+#: A group spans at most this many windows at each end (a longer revisit becomes several groups;
+#: the later ones agree with the estimate once the first is in).
+GROUP_EXTENT = 5
 #: A group's newest this many pending loop closures are searched for a consistent set (pairs grow
 #: as its square; one revisit's run is shorter).
 MAX_GROUP = 40
@@ -98,7 +101,15 @@ class Group:
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
 
     def near(self, older: int, newer: int, window: int) -> bool:
-        return range_distance(older, *self.older) <= window and range_distance(newer, *self.newer) <= window
+        """Both ends within ``window`` keyframes of the group's, and the group no longer than
+        GROUP_EXTENT windows at either end (local outliers, each near the last, would otherwise
+        make one group of the whole trajectory, and its far members' cycles are too loose to
+        tell anything)."""
+        if range_distance(older, *self.older) > window or range_distance(newer, *self.newer) > window:
+            return False
+        extent = GROUP_EXTENT * max(window, 1)
+        return (max(self.older[1], older) - min(self.older[0], older) <= extent
+                and max(self.newer[1], newer) - min(self.newer[0], newer) <= extent)
 
     def take(self, older: int, newer: int, index: int) -> None:
         self.members.append(index)
@@ -203,6 +214,11 @@ class ConsensusMode(RobustMode):
         prior = self.config["consensus.scale_prior_dof"]
         redundancy = self.dof * len(self._in_graph)
         self._scale = min(1.0, max(SCALE_FLOOR, (chi2 + prior) / (redundancy + prior)))
+
+    def _scale_known(self) -> bool:
+        """The variance factor rests on the graph more than on its prior (the accepted loop
+        closures' redundancy reached ``consensus.scale_prior_dof``)."""
+        return self.dof * len(self._in_graph) >= self.config["consensus.scale_prior_dof"]
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call."""
@@ -345,7 +361,8 @@ class ConsensusMode(RobustMode):
         where the map is loose; failing, it may still win a conflict (:meth:`_conflict`). Empty:
         the set does not go in."""
         passed, loose = self._innovation(members, view)
-        if len(passed) >= self.config["consensus.loose_support" if loose else "consensus.min_support"]:
+        tight = not loose and self._scale_known()  # before the graph shows its noise, the stated one is all there is
+        if len(passed) >= self.config["consensus.min_support" if tight else "consensus.loose_support"]:
             for index in passed:
                 self._group_of[index].provisional = self._group_of[index].provisional or loose
             return passed
