@@ -49,6 +49,7 @@ def _fake_node(odometry: List, loops: List):
     fake.get_logger = lambda: logging.getLogger("test_node_intake")
     fake._count = lambda reason: fake.counters.update([reason])
     fake._convert = types.MethodType(N.BackendNode._convert, fake)
+    fake._waiting = types.MethodType(N.BackendNode._waiting, fake)
     return fake
 
 
@@ -92,3 +93,16 @@ def test_a_burst_takes_at_most_drain_batch_from_each_reader(monkeypatch):
     assert sum(1 for lc, *_ in queued if not lc) == 3 and sum(1 for lc, *_ in queued if lc) == 4
     assert len(fake._edge_subscriptions[EdgeKind.ODOMETRY].messages) == 6
 
+
+
+def test_edges_are_queued_while_the_burst_is_still_taken():
+    """The merge is lazy: the worker may fold the first edges of a burst while the rest is taken."""
+    odometry = [_msg(k, k + 1, float(k + 1), EdgeKind.ODOMETRY) for k in range(1, 50)]
+    loops = [_msg(0, k, float(k), EdgeKind.LOOP_CLOSURE) for k in range(5, 50, 5)]
+    fake = _fake_node(odometry, loops)
+    reader = fake._edge_subscriptions[EdgeKind.ODOMETRY]
+    seen = []
+    take = reader.take_message
+    reader.take_message = lambda t, r: (seen.append(len(fake.inbox)), take(t, r))[1]
+    N.BackendNode._receive_burst(fake, _msg(0, 1, 1.0, EdgeKind.ODOMETRY), EdgeKind.ODOMETRY)
+    assert len(fake.inbox) == 50 + len(loops) and seen[-1] >= 40  # queued as they were taken

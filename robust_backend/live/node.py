@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import Any, Deque, Dict, Iterable, List, Optional, Tuple
+from typing import Any, Deque, Dict, Iterator, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -51,8 +51,9 @@ from .live import FoldResult, LiveGraph, LiveSettings, Refusal
 RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "hold_timeout", "diagnostics_period",
            "output_dir", "markers.line_width", "persist_period")
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
-STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges only queue
+STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges queue or a backlog folds
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
+BACKLOG_COST_RATIO = 40.0  # the same while a backlog folds (another complete group already waits)
 DRAIN_BATCH = 1000  # edges a subscription callback takes from each edge reader at most
 DECISIONS_DEPTH = 10000  # keep-last depth of the decision topics when the inputs keep all (qos_depth 0)
 SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
@@ -71,13 +72,10 @@ class Inbox:
         self._items: Deque[Tuple[float, Edge]] = collections.deque()
         self._ready = threading.Condition()
 
-    def put_all(self, items: Iterable[Tuple[float, Edge]]) -> None:
-        """Append (arrival, edge) items in their order, under one lock."""
+    def put(self, arrival: float, edge: Edge) -> None:
         with self._ready:
-            n = len(self._items)
-            self._items.extend(items)
-            if len(self._items) > n:
-                self._ready.notify()
+            self._items.append((arrival, edge))
+            self._ready.notify()
 
     def take(self, timeout: float) -> List[Tuple[float, Edge]]:
         """Everything queued, waiting up to ``timeout`` s for the first item."""
@@ -236,42 +234,48 @@ class BackendNode(Node):
         odometry before loop closure). Why both, and merged: draining only its own reader let
         odometry run ~1000 messages ahead of the sparse loop closures, and with a short
         reorder_window the graph folded groups before their loop closures came (Bovisa-04: 5 of 197
-        decisions unlike offline). heapq.merge only ever takes the head of a list, so each topic's
-        own order is kept whatever its stamps; a backlog reaches the worker in delivery order. Each
-        edge keeps its own arrival time (when it was converted): LiveGraph tells a dead end from a
-        stalled chain by comparing odometry arrivals, so a burst must not share one."""
-        batches: Dict[EdgeKind, List[Tuple[float, Edge]]] = {k: [] for k in (EdgeKind.ODOMETRY,
-                                                                             EdgeKind.LOOP_CLOSURE)}
-        self._convert(msg, kind, batches[kind])
-        for k, sub in self._edge_subscriptions.items():
-            for _ in range(DRAIN_BATCH):
-                try:
-                    with sub.handle:
-                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                except Exception:  # the subscription is going away (shutdown): the executor owns the rest
-                    break
-                if taken is None:
-                    break
-                self._convert(taken[0], k, batches[k])
-        merged = heapq.merge(batches[EdgeKind.ODOMETRY], batches[EdgeKind.LOOP_CLOSURE],
-                             key=lambda item: (item[1].stamp, item[1].kind is EdgeKind.LOOP_CLOSURE))
-        self.inbox.put_all(merged)
+        decisions unlike offline). heapq.merge only ever takes the head of a topic's stream, so each
+        topic's own order is kept whatever its stamps, and it takes lazily: each edge is queued as
+        soon as it is known to come next, so the worker folds while a burst is still being taken."""
+        first = self._convert(msg, kind)
+        streams = [self._waiting(k, sub, first if k is kind else None)
+                   for k, sub in self._edge_subscriptions.items()]
+        for arrival, edge in heapq.merge(*streams, key=lambda item: (item[1].stamp,
+                                                                     item[1].kind is EdgeKind.LOOP_CLOSURE)):
+            self.inbox.put(arrival, edge)
 
-    def _convert(self, msg: Odometry, kind: EdgeKind, out: List[Tuple[float, Edge]]) -> None:
-        """Convert and append (arrival, edge) to ``out``; a bad message is one warning and a counter
-        (never raises)."""
+    def _waiting(self, kind: EdgeKind, sub: Any, first: Optional[Tuple[float, Edge]]) -> Iterator[Tuple[float, Edge]]:
+        """``first``, then up to DRAIN_BATCH edges taken from ``sub``'s reader as they are asked for."""
+        if first is not None:
+            yield first
+        for _ in range(DRAIN_BATCH):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:  # the subscription is going away (shutdown): the executor owns the rest
+                return
+            if taken is None:
+                return
+            item = self._convert(taken[0], kind)
+            if item is not None:
+                yield item
+
+    def _convert(self, msg: Odometry, kind: EdgeKind) -> Optional[Tuple[float, Edge]]:
+        """(arrival, edge) of a message; None for a bad one: one warning and a counter (never raises).
+        Each edge has its own arrival time: LiveGraph tells a dead end from a stalled chain by
+        comparing odometry arrivals, so a burst must not share one."""
         try:
             edge = odometry_to_edge(msg, self.dim, kind)
         except AdapterError as err:
             self._count(err.reason)
             self.get_logger().warning(
                 f"refused {kind.value} edge {msg.header.frame_id!r} -> {msg.child_frame_id!r}: {err} [{err.reason}]")
-            return
+            return None
         except Exception as err:  # never raise out of a callback
             self._count("bad_message")
             self.get_logger().warning(f"refused {kind.value} message: {type(err).__name__}: {err} [bad_message]")
-            return
-        out.append((time.monotonic(), edge))
+            return None
+        return time.monotonic(), edge
 
     def _count(self, reason: str) -> None:
         with self._stats_lock:
@@ -380,11 +384,13 @@ class BackendNode(Node):
                 self._count("internal_error")
                 self.get_logger().error(f"worker: {type(err).__name__}: {err}")
 
-    def _publish_period(self) -> float:
+    def _publish_period(self, behind: bool = False) -> float:
         """publish_period, or longer when building the outputs is slow (a path of 10000 poses takes
-        ~0.3 s of Python): they take at most 1 / PUBLISH_COST_RATIO of the worker's time, so a
-        backlog folds at the offline speed; the idle flush always publishes."""
-        return max(float(self.values["publish_period"]), PUBLISH_COST_RATIO * self._publish_cost)
+        ~0.25 s of Python): they take at most 1 / PUBLISH_COST_RATIO of the worker's time, and
+        1 / BACKLOG_COST_RATIO while it is ``behind`` (folding a backlog), so a backlog folds at
+        nearly the offline speed; the idle flush always publishes."""
+        ratio = BACKLOG_COST_RATIO if behind else PUBLISH_COST_RATIO
+        return max(float(self.values["publish_period"]), ratio * self._publish_cost)
 
     def _sleep_time(self) -> float:
         now = time.monotonic()
@@ -405,6 +411,8 @@ class BackendNode(Node):
                 refusals += self.live.offer(edge, arrival)
             result = self.live.fold(time.monotonic(), interrupted=self._flush_interrupted)
             refusals += result.refusals
+            behind = self.backend.complete_groups() > 0  # a backlog: the next group waits already
+            self.update_seconds.extend(r.seconds for r in result.reports)
             # stopping: no messages (after a flush they take ~0.5 s for 700 decisions and 0.25 s for
             # a 1500-pose path to build, more than the 2 s shutdown budget has; the last write keeps them)
             decisions = self._new_decisions(result) if not self._stopping.is_set() else []
@@ -412,13 +420,16 @@ class BackendNode(Node):
             self._dirty = self._dirty or bool(result.reports) or bool(result.error)
             outputs = None
             if self._dirty and not self._stopping.is_set() and (
-                    flushed or now - self._last_publish >= self._publish_period()):
+                    flushed or now - self._last_publish >= self._publish_period(behind)):
+                began = time.monotonic()
                 outputs = self._outputs()
                 self._dirty = False
                 self._last_publish = now
-                self._publish_cost = time.monotonic() - now
-            if result.action or (items and now - self._status_time >= STATUS_PERIOD):
-                self._refresh_status(result)
+                self._publish_cost = time.monotonic() - began
+            # the status (~1 ms): after every action, but at most every STATUS_PERIOD while behind
+            fresh = now - self._status_time < STATUS_PERIOD
+            if (result.action and not (behind and fresh and result.action == "step")) or (items and not fresh):
+                self._refresh_status()
         for r in refusals:
             self.get_logger().warning(f"refused {_describe(r.edge)}: {r.message} [{r.reason}]")
         for warning in result.warnings:
@@ -527,10 +538,8 @@ class BackendNode(Node):
         markers = marker_array(self.types, segments, frame, stamp, float(self.values["markers.line_width"]))
         return path, markers
 
-    def _refresh_status(self, result: Optional[FoldResult] = None) -> None:
+    def _refresh_status(self) -> None:
         """The snapshot the diagnostics timer publishes (built under the lock, by the worker)."""
-        if result is not None:
-            self.update_seconds.extend(r.seconds for r in result.reports)
         states = Counter(d.state for d in self.backend.decisions.values())
         status = Status(
             mode=self.mode_name, dim=self.dim, keyframes=self.backend.folded_keyframes(),
