@@ -92,7 +92,10 @@ def test_paper_protocol_counts():
 def test_quick_protocol_trials():
     specs = sweep.expand(sweep.QUICK, stand_ins=False)
     keys = [s.key for s in specs]
-    assert len(keys) == 4 * 8 + 4 + 7 * 5  # Manhattan (RRR only at 100), 7 real-world / ring sets
+    from robust_backend.robust import MODES
+
+    n = len(MODES)  # every mode (consensus since issue 22)
+    assert len(keys) == 4 * 2 * (n - 1) + 4 + 7 * n  # Manhattan (RRR only at 100), 7 real-world / ring sets
     assert not [k for k in keys if k.mode == "rrr" and k.outliers > 100]
     assert {k.outliers for k in keys if k.dataset == "manhattan" and k.mode == "sc"} == {100, 1000}
     # an explicit count lifts RRR's cap; one trial of every (dataset, mode) first, longest first
@@ -100,9 +103,9 @@ def test_quick_protocol_trials():
     assert [s.key.outliers for s in lifted] == [1000] * 4
     order = [s.key for s in sweep.longest_first(specs)]
     assert (order[0].dataset, order[0].mode) == ("manhattan", "rrr")
-    first_round = order[:40]
-    assert len({(k.dataset, k.mode) for k in first_round}) == 40 and first_round[-1].dataset == "ring"
-    assert all(k.dataset == "manhattan" for k in order[40:])
+    first_round = order[:8 * n]
+    assert len({(k.dataset, k.mode) for k in first_round}) == 8 * n and first_round[-1].dataset == "ring"
+    assert all(k.dataset == "manhattan" for k in order[8 * n:])
 
 
 def test_quick_protocol_uses_stand_ins_without_data(tmp_path):
