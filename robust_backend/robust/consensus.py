@@ -442,9 +442,9 @@ class ConsensusMode(RobustMode):
         return to_target @ aa @ to_target.T + to_target @ ab + ab.T @ to_target.T + bb
 
     def _conflict(self, members: List[int]) -> List[int]:
-        """A set the map rejects, tried against the least uncertain path with the provisional
-        groups on it (accepted on a loose test) left out in turn, weakest first; when it then
-        passes with more members than each left out group has, those are revoked."""
+        """A set the map rejects, tried against the least uncertain path with the excludable groups
+        on it (:meth:`_excludable`) left out in turn, weakest first; when it then passes with more
+        members than each left out group has, those are revoked."""
         excluded: List[int] = []
         rep = self._links[members[len(members) // 2]]
         for _ in range(MAX_CONFLICTS + 1):
@@ -461,7 +461,7 @@ class ConsensusMode(RobustMode):
                 for index in passed:
                     self._group_of[index].provisional = self._group_of[index].provisional or loose
                 return passed
-            rest = [gid for gid in groups if gid not in excluded and self._groups[gid].provisional]
+            rest = [gid for gid in groups if gid not in excluded and self._excludable(self._groups[gid])]
             if not rest:
                 return []
             excluded.append(min(rest, key=lambda gid: len(self._groups[gid].accepted)))
@@ -474,6 +474,11 @@ class ConsensusMode(RobustMode):
                         odometry(self.chain, rep.target, link.target))
         error = logmap(link.measurement.between(moved[0]))
         return float(error @ np.linalg.solve(moved[1] + link.covariance, error))
+
+    def _excludable(self, group: Group) -> bool:
+        """A group a conflict may leave out: provisional, or fewer than ``consensus.min_support``
+        accepted (one an outlier group's member, agreeing with the map it bent, started alone)."""
+        return group.provisional or len(group.accepted) < self.config["consensus.min_support"]
 
     def _revoke(self, group: Group) -> None:
         """A group that lost a conflict: its loop closures leave the graph (rejected)."""
