@@ -36,7 +36,8 @@ COMMON = {"flush_timeout": 0.5, "diagnostics_period": 0.1, "publish_period": 0.2
 ONE_FLUSH = {"update_every": 100000}  # nothing folds while the stream arrives: one flush takes all of it
 RRR_EACH = {"rrr.odometry_rate": 0.0}  # every loop closure its own cluster (as the demo runs the synthetic worlds)
 RRR_LONG = {**RRR_EACH, "rrr.max_clusters_per_update": 100000, "rrr.max_solves_per_update": 100000,  # all in
-            "rrr.intra_iterations": 20, "rrr.joint_iterations": 20}  # one update, with longer solves
+            "rrr.intra_iterations": 20, "rrr.joint_iterations": 20,  # one update, with longer solves
+            "rrr.intra_odometry": "full"}  # and the full chain in each intra solve (composed: 2.5-4x faster, ~1.2 s in all)
 FLUSH_LINE = "flush: finish rounds / final relinearisations running"
 CUT_LINE = "is cut short"
 LEFT_LINE = "the worker is still inside an update after"
