@@ -137,6 +137,18 @@ class RobustMode(abc.ABC):
         return []
 
 
+def selection_of(add: List[int], remove: List[int], changed: set, in_graph: set) -> Selection:
+    """The Selection for loop closures entering (``add``) and leaving (``remove``) the graph;
+    the other ``changed`` ones are only re-decided. Updates the mode's ``in_graph`` and clears
+    ``changed`` (RRR and consensus keep both)."""
+    in_graph.difference_update(remove)
+    in_graph.update(add)
+    moved = set(add) | set(remove)
+    decided = sorted(i for i in changed if i not in moved)
+    changed.clear()
+    return Selection(add=add, remove=remove, decided=decided)
+
+
 def between_factor(edge: Edge, noise: gtsam.noiseModel.Base, source_key: int, target_key: int) -> gtsam.NonlinearFactor:
     """The native GTSAM between factor of an edge (odometry and plain loop closures)."""
     if edge.dim == 2:

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..core.edges import tangent_dim
 from . import params as P
-from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
+from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .chi2 import chi2_quantile
 from .map_path import MapPaths
 from .pairwise import Link, compose, oriented, consistent_set, cycle_chi2, logmap, odometry
@@ -520,9 +520,4 @@ class ConsensusMode(RobustMode):
         """Accepted loop closures enter the graph, revoked ones leave it, the rest only change state."""
         add = sorted(i for i in self._changed if self._state[i] is State.ACCEPTED and i not in self._in_graph)
         remove = sorted(i for i in self._changed if self._state[i] is not State.ACCEPTED and i in self._in_graph)
-        self._in_graph.difference_update(remove)
-        self._in_graph.update(add)
-        moved = set(add) | set(remove)
-        decided = sorted(i for i in self._changed if i not in moved)
-        self._changed.clear()
-        return Selection(add=add, remove=remove, decided=decided)
+        return selection_of(add, remove, self._changed, self._in_graph)

@@ -40,7 +40,7 @@ import gtsam
 
 from ..core.edges import Edge
 from . import params as P
-from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key
+from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .rrr_chain import IntraOutcome, OdometryChain
 from .rrr_worker import IntraWorker, WorkerFailed
 
@@ -688,12 +688,7 @@ class RRRMode(RobustMode):
         add = [i for cid in self._accepted if cid not in accepted_before
                for i in self.clusters[cid].good if i not in self._in_graph]
         remove = sorted(i for i in self._changed if i in self._in_graph and self._state[i] is not State.ACCEPTED)
-        self._in_graph.difference_update(remove)
-        self._in_graph.update(add)
-        moved = set(add) | set(remove)
-        decided = sorted(i for i in self._changed if i not in moved)
-        self._changed.clear()
-        return Selection(add=add, remove=remove, decided=decided)
+        return selection_of(add, remove, self._changed, self._in_graph)
 
     # ----------------------------------------------------------------------------- helpers
     def _chi2_at(self, members: Sequence[int], estimate: gtsam.Values) -> Optional[float]:
