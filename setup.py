@@ -25,6 +25,7 @@ setup(
             "dataset_to_bag = robust_backend.tools.dataset_to_bag:main",
             "play_bag = robust_backend.tools.play_bag:main",
             "backend_node = robust_backend.live.node:main",
+            "simulate_robot = robust_backend.tools.simulate_robot:main",
         ],
     },
 )

@@ -38,6 +38,8 @@
     persist_period: 5.0
     # [ro] start from this persisted graph (a persist_path file; a missing file means start empty) ('' = start empty)
     initial_graph: ""
+    # [ro] broadcast map_frame -> the odom frame on /tf with every pose (needs tf2_msgs importable; else one info line and off)
+    publish_tf: true
     isam2:
       # [ro] iSAM2 relinearization threshold; [0.0, 100.0]
       relinearize_threshold: 0.1
@@ -56,6 +58,21 @@
     markers:
       # m; width of the loop-closure lines; [0.0, 100.0]
       line_width: 0.05
+    keyframe:
+      # [ro] m; from the odom input, a keyframe when the robot moved this far since the last one; [1.0e-06, 1000000.0]
+      distance: 1.0
+      # [ro] rad; ... or turned this much; [1.0e-06, 1000000.0]
+      angle: 0.5
+      # [ro] s; ... or this long passed (0 = off); [0.0, 1000000.0]
+      period: 0.0
+      # [ro] m, m, m, rad, rad, rad (x, y, z, rot x, rot y, rot z); sigmas of an odometry edge the node makes when the odom messages' covariance does not grow between the two keyframes (2D reads x, y, rot z); [1.0e-09, 1000000.0] each
+      odometry_sigmas: [0.05, 0.05, 0.05, 0.02, 0.02, 0.02]
+      # [ro] odom messages kept to look up the pose at a loop closure's stamp; [2, 100000000]
+      history: 100000
+      # [ro] s; a loop closure naming a time odometry has not reached waits while odometry arrives, and is refused as stamp_too_new once none arrived for this long (at most 10x this in all); one naming a time after the newest keyframe waits this long for a nearer keyframe, then takes the newest; [0.0, 3600.0]
+      stamp_wait: 5.0
+      # [ro] loop closures by stamp waiting at most; beyond it the oldest is refused as stamp_wait_overflow; [1, 100000000]
+      max_waiting: 10000
     sc:
       # [ro] SC switch prior sigma Xi (paper: 1)
       xi: 1.0

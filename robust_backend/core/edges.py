@@ -114,3 +114,25 @@ def is_positive_definite(matrix: np.ndarray) -> bool:
 
 def pose_is_finite(pose: Pose) -> bool:
     return bool(np.all(np.isfinite(pose.matrix())))
+
+
+def interpolate(a: Pose, b: Pose, t: float) -> Pose:
+    """The pose a fraction ``t`` of the way from ``a`` to ``b`` (on the group: constant velocity)."""
+    cls = type(a)
+    return a.compose(cls.Expmap(cls.Logmap(a.between(b)) * t))
+
+
+def rotation_matrix(pose: Pose) -> np.ndarray:
+    """3x3 rotation of a Pose3, or of a Pose2 as a rotation about z."""
+    if isinstance(pose, gtsam.Pose2):
+        c, s = math.cos(pose.theta()), math.sin(pose.theta())
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.asarray(pose.rotation().matrix(), dtype=float)
+
+
+def rotate_covariance(covariance: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """R C R^T for a 6x6 ROS-order covariance (translation and rotation blocks both turned by R)."""
+    m = np.zeros((6, 6))
+    m[:3, :3] = m[3:, 3:] = rotation
+    out = m @ np.asarray(covariance, dtype=float) @ m.T
+    return 0.5 * (out + out.T)

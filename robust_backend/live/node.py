@@ -31,12 +31,15 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry, Path
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import AdapterError
 from msg_adapters.edges import odometry_to_edge
+from msg_adapters.odom import (is_stamp_name, keyframe_message, odometry_to_named_loop, odometry_to_sample,
+                               pose_message, transform_message)
 from msg_adapters.outputs import Status, decision_message, diagnostics_message, marker_array, path_message
 from msg_adapters.types import rclpy_types
 
@@ -45,11 +48,14 @@ from ..core.edges import Edge, EdgeKind
 from ..core.graph import Backend
 from ..robust import State
 from . import parameters as P
-from . import persist, snapshot
+from . import correction, persist, snapshot
+from .keyframer import Keyframer, OdomRefused
 from .live import FoldResult, LiveGraph, LiveSettings, Refusal
+from .stamped_loops import StampResolver
 
 RUNTIME = ("map_frame", "publish_period", "flush_timeout", "reorder_window", "hold_timeout", "diagnostics_period",
            "output_dir", "markers.line_width", "persist_period")
+STAMP_RETRY_PERIOD = 0.1  # s; how often loop closures by stamp that wait are tried again (their expiry)
 MAX_SLEEP = 0.25  # s; the worker re-checks its deadlines at least this often
 STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges queue or a backlog folds
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
@@ -130,6 +136,11 @@ class BackendNode(Node):
                                                          int(self.values["max_held"]), float(self.values["gap_sigma"]),
                                                          float(self.values["odometry_stamp_jump"])))
         self.types = rclpy_types()
+        # the odom input (touched by the intake callbacks only, one at a time: one callback group)
+        self.keyframer = Keyframer(self.dim, P.keyframe_settings(self.values))
+        self.resolver = StampResolver(self.keyframer, float(self.values["keyframe.stamp_wait"]),
+                                      int(self.values["keyframe.max_waiting"]))
+        self._map_to_odom: Optional[Any] = None  # T_map_odom (the worker sets it after an update)
         self._lock = threading.Lock()  # the Backend and LiveGraph
         self._stats_lock = threading.Lock()  # counters and the status snapshot
         self.inbox = Inbox()
@@ -199,8 +210,30 @@ class BackendNode(Node):
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
         self.diagnostics_timer = self.create_timer(float(self.values["diagnostics_period"]), self.publish_diagnostics,
                                                    callback_group=intake)
+        self._create_odom_interfaces(intake, edges_qos, depth, latched)
         self.create_service(Trigger, "~/save", self._save, callback_group=services)
         self.create_service(Trigger, "~/reset", self._reset, callback_group=services)
+
+    def _create_odom_interfaces(self, intake: Any, odom_qos: QoSProfile, depth: int, latched: QoSProfile) -> None:
+        """The robot path (docs/front_end.md): ``odom`` in (the edges' QoS: a burst loses nothing);
+        ``keyframes``, ``map_to_odom``, ``pose`` (and /tf) out."""
+        self.create_subscription(Odometry, "odom", self._receive_odom, odom_qos, callback_group=intake)
+        self.keyframes_pub = self.create_publisher(
+            Odometry, "keyframes", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                              reliability=ReliabilityPolicy.RELIABLE,
+                                              durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.map_to_odom_pub = self.create_publisher(TransformStamped, "map_to_odom", latched)
+        self.pose_pub = self.create_publisher(Odometry, "pose", 100)
+        self.tf_pub = None
+        if bool(self.values["publish_tf"]):
+            try:
+                from tf2_msgs.msg import TFMessage
+            except ImportError:
+                self.get_logger().info("tf2_msgs is not importable: no /tf broadcast (map_to_odom and pose are "
+                                       "published; README, 'Raw odometry')")
+            else:
+                self.tf_pub = self.create_publisher(TFMessage, "/tf", 100)
+        self.create_timer(STAMP_RETRY_PERIOD, self._retry_stamped, callback_group=intake)
 
     # ------------------------------------------------------- parameters
     def _check_parameters(self, params) -> SetParametersResult:
@@ -263,7 +296,11 @@ class BackendNode(Node):
     def _convert(self, msg: Odometry, kind: EdgeKind) -> Optional[Tuple[float, Edge]]:
         """(arrival, edge) of a message; None for a bad one: one warning and a counter (never raises).
         Each edge has its own arrival time: LiveGraph tells a dead end from a stalled chain by
-        comparing odometry arrivals, so a burst must not share one."""
+        comparing odometry arrivals, so a burst must not share one. A loop closure naming a time
+        (``@SEC.NANOSEC``) goes to the StampResolver instead; what it resolves is queued directly."""
+        if kind is EdgeKind.LOOP_CLOSURE and (is_stamp_name(msg.header.frame_id) or is_stamp_name(msg.child_frame_id)):
+            self._offer_named(msg)
+            return None
         try:
             edge = odometry_to_edge(msg, self.dim, kind)
         except AdapterError as err:
@@ -276,6 +313,72 @@ class BackendNode(Node):
             self.get_logger().warning(f"refused {kind.value} message: {type(err).__name__}: {err} [bad_message]")
             return None
         return time.monotonic(), edge
+
+    # ------------------------------------------------------ odom input
+    def _receive_odom(self, msg: Odometry) -> None:
+        """``odom`` callback: keyframes and odometry edges (Keyframer), waiting loop closures by stamp
+        tried again, then ``pose`` (and /tf) with the current map correction. Never raises."""
+        try:
+            self._take_odom(msg)
+        except Exception as err:  # never raise out of a callback
+            self._count("bad_message")
+            self.get_logger().warning(f"refused odom message: {type(err).__name__}: {err} [bad_message]")
+
+    def _take_odom(self, msg: Odometry) -> None:
+        try:
+            sample = odometry_to_sample(msg, self.dim)
+            keyframe, edge = self.keyframer.offer(sample)
+        except (AdapterError, OdomRefused) as err:
+            self._count(err.reason)
+            self.get_logger().warning(f"refused odom message (stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d},"
+                                      f" frame {msg.header.frame_id!r}): {err} [{err.reason}]")
+            return
+        now = time.monotonic()
+        self.resolver.odometry_arrived(now)
+        if keyframe is not None:
+            if self._map_to_odom is None:
+                self._map_to_odom = correction.initial_map_to_odom(keyframe)
+            self.keyframes_pub.publish(keyframe_message(self.types, keyframe.id, keyframe.stamp, keyframe.pose,
+                                                        keyframe.covariance, sample.frame))
+            if edge is not None:
+                self.inbox.put(now, edge)
+        self._queue_resolved(*self.resolver.retry(now))
+        self._publish_pose(msg, sample.stamp, sample.pose, sample.frame)
+
+    def _publish_pose(self, msg: Odometry, stamp: float, odom_pose: Any, odom_frame: str) -> None:
+        """``pose`` = T_map_odom * T_odom_base, and map -> odom on /tf, stamped as the odom message."""
+        map_to_odom = self._map_to_odom
+        if map_to_odom is None:
+            return
+        frame = str(self.values["map_frame"])
+        self.pose_pub.publish(pose_message(self.types, frame, msg.child_frame_id, stamp, map_to_odom.compose(odom_pose),
+                                           msg.twist))
+        if self.tf_pub is not None:
+            transform = transform_message(self.types, frame, odom_frame, stamp, map_to_odom)
+            self.tf_pub.publish(self.types.new("tf2_msgs/msg/TFMessage", transforms=[transform]))
+
+    def _offer_named(self, msg: Odometry) -> None:
+        """A loop closure by stamp: decoded, resolved now or left waiting (StampResolver)."""
+        try:
+            loop = odometry_to_named_loop(msg, self.dim)
+        except AdapterError as err:
+            self._count(err.reason)
+            self.get_logger().warning(f"refused loop_closure {msg.header.frame_id!r} -> {msg.child_frame_id!r}: "
+                                      f"{err} [{err.reason}]")
+            return
+        self._queue_resolved(*self.resolver.offer(loop, time.monotonic()))
+
+    def _retry_stamped(self) -> None:
+        """Timer: loop closures by stamp that wait are tried again (and expire)."""
+        if self.resolver.waiting():
+            self._queue_resolved(*self.resolver.retry(time.monotonic()))
+
+    def _queue_resolved(self, edges: List[Edge], refusals: List[Refusal]) -> None:
+        for edge in edges:
+            self.inbox.put(time.monotonic(), edge)
+        for r in refusals:
+            self._count(r.reason)
+            self.get_logger().warning(f"refused {r.message} [{r.reason}]")
 
     def _count(self, reason: str) -> None:
         with self._stats_lock:
@@ -413,6 +516,7 @@ class BackendNode(Node):
             refusals += result.refusals
             behind = self.backend.complete_groups() > 0  # a backlog: the next group waits already
             self.update_seconds.extend(r.seconds for r in result.reports)
+            corrected = self._correct() if result.reports else None
             # stopping: no messages (after a flush they take ~0.5 s for 700 decisions and 0.25 s for
             # a 1500-pose path to build, more than the 2 s shutdown budget has; the last write keeps them)
             decisions = self._new_decisions(result) if not self._stopping.is_set() else []
@@ -445,6 +549,8 @@ class BackendNode(Node):
             self.get_logger().error(f"update failed (the node keeps running): {result.error} [solver_error]")
         for accepted, msg in decisions:
             (self.accepted_pub if accepted else self.rejected_pub).publish(msg)
+        if corrected is not None and not self._stopping.is_set():
+            self.map_to_odom_pub.publish(corrected)
         if outputs is not None:
             self.path_pub.publish(outputs[0])
             self.markers_pub.publish(outputs[1])
@@ -521,6 +627,18 @@ class BackendNode(Node):
                         decision_message(self.types, self.backend.loop_closures[index].edge)))
         return out
 
+    def _correct(self) -> Optional[Any]:
+        """After an update (under the lock): the new T_map_odom, as the map_to_odom message (None
+        without odom input)."""
+        found = correction.map_to_odom(self.live.order, self.backend.estimate(), self.keyframer.by_id, self.dim)
+        if found is None:
+            return None
+        self._map_to_odom = found[1]
+        last = self.keyframer.last
+        stamp = last.stamp if last is not None else self.keyframer.by_id[found[0]].stamp
+        return transform_message(self.types, str(self.values["map_frame"]), self.keyframer.frame or "odom", stamp,
+                                 found[1])
+
     def _outputs(self) -> Tuple[Any, Any]:
         """Path and markers of the current estimate (called under the lock)."""
         poses = self.backend.poses()
@@ -548,7 +666,10 @@ class BackendNode(Node):
             queue_length=self.live.queue_length(), update_seconds=list(self.update_seconds),
             counters=dict(self.backend.rejected),
             extra={"keyframes_received": len(self.live.order), "held_edges": self.live.held(),
-                   "held_odometry": self.live.held_odometry(), "odometry_gaps": len(self.live.gaps)})
+                   "held_odometry": self.live.held_odometry(), "odometry_gaps": len(self.live.gaps),
+                   "odom_keyframes": len(self.keyframer.keyframes), "odom_edges_from_growth": self.keyframer.from_growth,
+                   "odom_edges_from_sigmas": self.keyframer.from_sigmas, "stamp_loops_waiting": self.resolver.waiting(),
+                   "stamp_loops_corrected": self.resolver.corrected})
         with self._stats_lock:
             self._status = status
         self._status_time = time.monotonic()
@@ -612,6 +733,9 @@ class BackendNode(Node):
             self.inbox.take(0.0)
             self.backend.reset()
             self.live.reset()
+            self.keyframer = Keyframer(self.dim, self.keyframer.settings)  # ids start at 0 again
+            self.resolver = StampResolver(self.keyframer, self.resolver.wait, self.resolver.max_waiting)
+            self._map_to_odom = None
             self._announced.clear()
             self.update_seconds.clear()
             with self._stats_lock:

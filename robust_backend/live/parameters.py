@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from ..core.graph import BackendSettings
+from .keyframer import DEFAULT_SIGMAS, KeyframeSettings
 from ..robust import MODES, make_mode
 
 NODE_NAME = "backend_node"
@@ -35,6 +36,10 @@ class ParamSpec:
     @property
     def is_float(self) -> bool:
         return isinstance(self.default, float)
+
+    @property
+    def is_list(self) -> bool:
+        return isinstance(self.default, list)
 
 
 def _from_mode_modules(name: str) -> Dict[str, Any]:
@@ -120,6 +125,23 @@ def node_parameters() -> List[ParamSpec]:
         ParamSpec("initial_graph", "", "start from this persisted graph (a persist_path file; a missing file "
                   "means start empty) ('' = start empty)", read_only=True),
         ParamSpec("markers.line_width", 0.05, "m; width of the loop-closure lines", 0.0, 100.0),
+        ParamSpec("keyframe.distance", 1.0, "m; from the odom input, a keyframe when the robot moved this far "
+                  "since the last one", 1e-6, 1e6, read_only=True),
+        ParamSpec("keyframe.angle", 0.5, "rad; ... or turned this much", 1e-6, 1e6, read_only=True),
+        ParamSpec("keyframe.period", 0.0, "s; ... or this long passed (0 = off)", 0.0, 1e6, read_only=True),
+        ParamSpec("keyframe.odometry_sigmas", list(DEFAULT_SIGMAS), "m, m, m, rad, rad, rad (x, y, z, rot x, rot y, "
+                  "rot z); sigmas of an odometry edge the node makes when the odom messages' covariance does not grow "
+                  "between the two keyframes (2D reads x, y, rot z)", 1e-9, 1e6, read_only=True),
+        ParamSpec("keyframe.history", 100000, "odom messages kept to look up the pose at a loop closure's stamp",
+                  2, 100000000, read_only=True),
+        ParamSpec("keyframe.stamp_wait", 5.0, "s; a loop closure naming a time odometry has not reached waits while "
+                  "odometry arrives, and is refused as stamp_too_new once none arrived for this long (at most 10x this "
+                  "in all); one naming a time after the newest keyframe waits this long for a nearer keyframe, then "
+                  "takes the newest", 0.0, 3600.0, read_only=True),
+        ParamSpec("keyframe.max_waiting", 10000, "loop closures by stamp waiting at most; beyond it the oldest is "
+                  "refused as stamp_wait_overflow", 1, 100000000, read_only=True),
+        ParamSpec("publish_tf", True, "broadcast map_frame -> the odom frame on /tf with every pose (needs tf2_msgs "
+                  "importable; else one info line and off)", read_only=True),
     ]
     described = _mode_descriptions()
     for name, default in mode_defaults().items():
@@ -137,12 +159,15 @@ def check(specs: Sequence[ParamSpec], values: Mapping[str, Any]) -> None:
             continue
         if spec.choices and value not in spec.choices:
             raise ValueError(f"parameter {name}: must be one of {', '.join(spec.choices)}, got {value!r}")
-        if (spec.is_float or spec.is_integer) and not isinstance(value, bool):
-            x = float(value)
-            if not math.isfinite(x):
-                raise ValueError(f"parameter {name}: must be finite, got {value!r}")
-            if spec.low is not None and x < spec.low or spec.high is not None and x > spec.high:
-                raise ValueError(f"parameter {name}: must be within [{spec.low}, {spec.high}], got {value!r}")
+        if spec.is_list and len(list(value)) != len(spec.default):
+            raise ValueError(f"parameter {name}: must have {len(spec.default)} values, got {list(value)!r}")
+        if (spec.is_float or spec.is_integer or spec.is_list) and not isinstance(value, bool):
+            for x in (list(value) if spec.is_list else [value]):
+                x = float(x)
+                if not math.isfinite(x):
+                    raise ValueError(f"parameter {name}: must be finite, got {value!r}")
+                if spec.low is not None and x < spec.low or spec.high is not None and x > spec.high:
+                    raise ValueError(f"parameter {name}: must be within [{spec.low}, {spec.high}], got {value!r}")
 
 
 def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
@@ -156,6 +181,14 @@ def backend_settings(values: Mapping[str, Any]) -> BackendSettings:
                            final_error_tolerance=float(values.get("isam2.final_error_tolerance",
                                                                   BackendSettings.final_error_tolerance)),
                            final_restart=bool(values.get("isam2.final_restart", BackendSettings.final_restart)))
+
+
+def keyframe_settings(values: Mapping[str, Any]) -> KeyframeSettings:
+    """The keyframer's settings (the odom input)."""
+    return KeyframeSettings(distance=float(values["keyframe.distance"]), angle=float(values["keyframe.angle"]),
+                            period=float(values["keyframe.period"]),
+                            odometry_sigmas=tuple(float(x) for x in values["keyframe.odometry_sigmas"]),
+                            history=int(values["keyframe.history"]))
 
 
 def mode_params(values: Mapping[str, Any]) -> Dict[str, Any]:
@@ -181,6 +214,8 @@ def _yaml_value(value: Any) -> str:
         return text
     if isinstance(value, int):
         return str(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_value(v) for v in value) + "]"
     return '"' + str(value).replace('"', '\\"') + '"'
 
 
@@ -188,7 +223,8 @@ def _range_text(spec: ParamSpec) -> str:
     if spec.choices:
         return " | ".join(spec.choices)
     if spec.low is not None:
-        return f"[{_yaml_value(type(spec.default)(spec.low))}, {_yaml_value(type(spec.default)(spec.high))}]"
+        kind = type(spec.default[0]) if spec.is_list else type(spec.default)
+        return f"[{_yaml_value(kind(spec.low))}, {_yaml_value(kind(spec.high))}]" + (" each" if spec.is_list else "")
     return ""
 
 

@@ -129,6 +129,9 @@ class Recording:
     diagnostics: Optional[Dict[str, str]] = None
     diagnostics_count: int = 0
     markers: Optional[Any] = None
+    keyframes: List[Any] = field(default_factory=list)  # nav_msgs/Odometry announcements (odom input)
+    poses: List[Tuple[float, Any]] = field(default_factory=list)  # (arrival, nav_msgs/Odometry `pose`)
+    map_to_odom: List[Any] = field(default_factory=list)  # geometry_msgs/TransformStamped
 
 
 class Ros:
@@ -141,6 +144,7 @@ class Ros:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry, Path as PathMsg
         from visualization_msgs.msg import MarkerArray
 
@@ -160,7 +164,11 @@ class Ros:
         n.create_subscription(Odometry, "loop_closures/rejected", lambda m: self._on_decision(m, False), deep)
         n.create_subscription(DiagnosticArray, "diagnostics", self._on_diagnostics, 10)
         n.create_subscription(MarkerArray, "loop_closures/markers", self._on_markers, latched)
+        n.create_subscription(Odometry, "keyframes", lambda m: self._append("keyframes", m), deep)
+        n.create_subscription(Odometry, "pose", lambda m: self._append("poses", (time.monotonic(), m)), deep)
+        n.create_subscription(TransformStamped, "map_to_odom", lambda m: self._append("map_to_odom", m), deep)
         self.odometry_pub = None
+        self.odom_pub = None
         self.loop_pub = None
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
@@ -190,6 +198,10 @@ class Ros:
                 self.rec.diagnostics = values
                 self.rec.diagnostics_count += 1
 
+    def _append(self, name: str, item: Any) -> None:
+        with self._lock:
+            getattr(self.rec, name).append(item)
+
     def _on_markers(self, msg) -> None:
         with self._lock:
             self.rec.markers = msg
@@ -205,11 +217,22 @@ class Ros:
         self.loop_pub = self.node.create_publisher(Odometry, "loop_closures", qos)
         return self.odometry_pub, self.loop_pub
 
+    def odom_publishers(self, depth: int = 1000):
+        """Publishers of a robot: ``odom`` (raw odometry) and ``loop_closures`` (by stamp), reliable."""
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        self.odom_pub = self.node.create_publisher(Odometry, "odom", qos)
+        self.loop_pub = self.node.create_publisher(Odometry, "loop_closures", qos)
+        return self.odom_pub, self.loop_pub
+
     def wait_for_node(self, timeout: float = 20.0) -> None:
         """Until the node's subscriptions and publishers are matched with ours (both directions)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            subs = [p.get_subscription_count() for p in (self.odometry_pub, self.loop_pub) if p is not None]
+            subs = [p.get_subscription_count() for p in (self.odometry_pub, self.odom_pub, self.loop_pub) if p is not None]
             pubs = self.node.count_publishers("path") + self.node.count_publishers("loop_closures/accepted")
             if all(s >= 1 for s in subs) and pubs >= 2 and self.rec.diagnostics is not None:
                 time.sleep(0.3)  # let the reverse direction of discovery settle
@@ -227,7 +250,8 @@ class Ros:
     def snapshot(self) -> Recording:
         with self._lock:
             return Recording(list(self.rec.paths), list(self.rec.decisions), dict(self.rec.diagnostics or {}),
-                             self.rec.diagnostics_count, self.rec.markers)
+                             self.rec.diagnostics_count, self.rec.markers, list(self.rec.keyframes),
+                             list(self.rec.poses), list(self.rec.map_to_odom))
 
     def wait_until(self, predicate, timeout: float, period: float = 0.05) -> bool:
         deadline = time.monotonic() + timeout
