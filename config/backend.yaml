@@ -137,4 +137,4 @@
       # [ro] consensus: members a set needs to pass against a loose map path
       loose_support: 6
       # [ro] consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by
-      scale_prior_dof: 30.0
+      scale_prior_dof: 5.0

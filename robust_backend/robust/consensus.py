@@ -4,24 +4,24 @@ Pending and rejected loop closures live outside the graph (no fill-in, memory or
 them). Each update, for the loop closures whose keyframes are folded:
 
 1. **agree**: a loop closure whose chi2 against the current estimate, with its covariance scaled
-   by ``consensus.agree_scale``, is within the ``consensus.quantile`` bound goes in at once: it
-   says what the map already says (the many loop closures of a place revisited after the map
-   closed there). Rejected ones are tested again when the accepted set has changed.
-2. **group**: the others gather in groups whose two ends lie within ``consensus.window``
-   keyframes of the group's (the run of loop closures one revisit produces). Inside a group
-   the largest mutually consistent set (:mod:`.pairwise`, PCM's cycle test through the
-   odometry) is a candidate once it has ``consensus.min_support`` members.
-3. **map test**: the set against what the map says about the relative pose of its keyframes
-   (:mod:`.map_path`: the composed measurements along the least uncertain path through the
-   odometry and the accepted groups, with their covariance). Where that path is loose (the
-   odometry of a long loop alone, covariance trace above ``consensus.loose_ratio`` times the
-   loop closure's) a set needs ``consensus.loose_support`` members: outliers that agree by
-   chance come in small sets, a revisit in a long run. A set that fails against a path through
-   accepted groups with less support than itself, and passes once they are left out, wins:
-   those groups are revoked (removed from iSAM2) and the set goes in (maximum consensus, decided
-   incrementally).
+   by ``consensus.agree_scale`` (plus a revisit's dead reckoning since its run's last accepted
+   loop closure), is within the ``consensus.quantile`` bound goes in at once: it says what the
+   map already says. Rejected ones are tested again when the accepted set has changed.
+2. **singles**: one near the estimate goes in alone by the innovation test (its chi2 with
+   iSAM2's joint marginal of its keyframes added) where that marginal is tight.
+3. **sets**: the others gather in groups whose two ends lie within ``consensus.window``
+   keyframes of the group's (the run of loop closures one revisit produces); the largest
+   mutually consistent set of a group (:mod:`.pairwise`, PCM's cycle test through the odometry)
+   with ``consensus.min_support`` members takes the innovation test; where the marginal is
+   loose it needs ``consensus.loose_support`` members and is provisional.
+4. **conflicts**: a set the map rejects is tried against the least uncertain path through the
+   odometry and the accepted groups (:mod:`.map_path`) with provisional or weak groups left out;
+   if it then passes with more members than each, they are revoked (``removeFactorIndices``).
 
-A group below its support when its window has passed is rejected (re-tested by agree later).
+Every bound is scaled by the variance factor the accepted graph shows (datasets state
+covariances far above their noise). Until that factor rests on the graph, short loops (within 2
+windows, where local outliers are) wait: at the stated noise a local outlier fits. A group below
+its support when its window has passed is rejected (re-tested by agree later).
 Measurements and the designs tried: docs/consensus.md.
 """
 from __future__ import annotations
@@ -51,7 +51,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.min_support": 3,
     "consensus.loose_steps": 5.0,
     "consensus.loose_support": 6,
-    "consensus.scale_prior_dof": 30.0,
+    "consensus.scale_prior_dof": 5.0,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
@@ -78,6 +78,9 @@ GROUP_EXTENT = 5
 #: A group's newest this many pending loop closures are searched for a consistent set (pairs grow
 #: as its square; one revisit's run is shorter).
 MAX_GROUP = 40
+#: The variance factor counts as known once the accepted loop closures' redundancy reaches this
+#: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
+KNOWN_REDUNDANCY = 30
 #: The variance factor's lower bound (a graph of few, exact loop closures shows almost none).
 SCALE_FLOOR = 0.1
 #: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
@@ -193,8 +196,8 @@ class ConsensusMode(RobustMode):
     def _step(self, view: GraphView, final: bool) -> Selection:
         self._refresh_scale(view)
         self._register(view.estimate)
-        agreed = self._agree(view.estimate)
-        taken = self._singles(view) + self._sets(view)
+        agreed = self._agree(view.estimate, final)
+        taken = self._singles(view, final) + self._sets(view)
         self._expire(final and not (agreed or taken))
         return self._selection()
 
@@ -216,9 +219,10 @@ class ConsensusMode(RobustMode):
         self._scale = min(1.0, max(SCALE_FLOOR, (chi2 + prior) / (redundancy + prior)))
 
     def _scale_known(self) -> bool:
-        """The variance factor rests on the graph more than on its prior (the accepted loop
-        closures' redundancy reached ``consensus.scale_prior_dof``)."""
-        return self.dof * len(self._in_graph) >= self.config["consensus.scale_prior_dof"]
+        """The variance factor rests on the graph (the accepted loop closures' redundancy reached
+        KNOWN_REDUNDANCY; with the prior at 30 dof instead of 5 it stayed near 1 that long and the
+        first local outliers went in: Manhattan + 1000 local seed 3 3.39 m, Sphere2500 seed 3 1.48)."""
+        return self.dof * len(self._in_graph) >= KNOWN_REDUNDANCY
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call."""
@@ -256,7 +260,7 @@ class ConsensusMode(RobustMode):
         self._group_of[lc.index] = group
 
     # ------------------------------------------------------------------ agree
-    def _agree(self, estimate: gtsam.Values) -> List[int]:
+    def _agree(self, estimate: gtsam.Values, final: bool) -> List[int]:
         """Pending (and, after the accepted set changed, rejected) loop closures the estimate agrees
         with: chi2 within the bound at ``consensus.agree_scale`` times their covariance; for one
         spanning more than 2 ``consensus.window`` keyframes (a revisit), plus the odometry's
@@ -273,15 +277,18 @@ class ConsensusMode(RobustMode):
         touched = self._touched_ordinals()
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         scale = self.config["consensus.agree_scale"]
+        reach = 2 * self.config["consensus.window"]
+        early = not (final or self._scale_known())
         agreed = []
         for index, x in zip(candidates, chi2):
+            link = self._links[index]
+            if early and link.target - link.source <= reach:
+                continue  # a short loop waits for the graph's noise: at the stated one a local outlier fits
             if x <= self.agree_bound * self._scale:
                 agreed.append(index)
                 continue
             if x > PLAUSIBLE * self.agree_bound * self._scale:
                 continue
-            link = self._links[index]
-            reach = 2 * self.config["consensus.window"]
             k = bisect.bisect_right(touched, link.target) - 1
             if link.target - link.source <= reach or k < 0 or not 0 < link.target - touched[k] <= reach:
                 continue
@@ -364,7 +371,7 @@ class ConsensusMode(RobustMode):
         tight = not loose and self._scale_known()  # before the graph shows its noise, the stated one is all there is
         if len(passed) >= self.config["consensus.min_support" if tight else "consensus.loose_support"]:
             for index in passed:
-                self._group_of[index].provisional = self._group_of[index].provisional or loose
+                self._group_of[index].provisional = self._group_of[index].provisional or not tight
             return passed
         return self._conflict(members)
 
@@ -395,12 +402,15 @@ class ConsensusMode(RobustMode):
         spread = math.sqrt(self._scale * max(0.0, float(np.linalg.eigvalsh(covariance[rows, rows])[-1])))
         return spread > self.config["consensus.loose_steps"] * self._step_length()
 
-    def _singles(self, view: GraphView) -> List[int]:
+    def _singles(self, view: GraphView, final: bool) -> List[int]:
         """Pending loop closures the estimate nearly agrees with (chi2 within PLAUSIBLE times the
         agree bound), each through the innovation test once, taken where the map is tight: a
         loop closure alone closing a long loop (Manhattan 327 -> 2907) that random, local and
         group outliers, metres off, never come near."""
-        todo = [i for i in self._pending if i not in self._single_tested]
+        reach = 2 * self.config["consensus.window"]
+        early = not (final or self._scale_known())
+        todo = [i for i in self._pending if i not in self._single_tested
+                and not (early and self._links[i].target - self._links[i].source <= reach)]
         if not todo:
             return []
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
