@@ -132,6 +132,7 @@ class Stats:
     expired: int = 0
     marginals: int = 0  # iSAM2 joint marginals asked for the innovation test
     singles: int = 0  # loop closures taken alone by the innovation test
+    audited: int = 0  # provisional groups revoked by the audit after a set went in
 
 
 class ConsensusMode(RobustMode):
@@ -159,6 +160,7 @@ class ConsensusMode(RobustMode):
         self._groups: List[Group] = []
         self._group_of: Dict[int, Group] = {}
         self._pairs: Dict[tuple, float] = {}  # cycle chi2 of a pair (at the stated covariances)
+        self._audited = -1  # the accepted set's version the provisional groups were audited at
         self._scale = 1.0  # the variance factor the accepted graph shows (_refresh_scale)
         self._in_graph: set = set()
         self._changed: set = set()
@@ -198,6 +200,9 @@ class ConsensusMode(RobustMode):
         self._register(view.estimate)
         agreed = self._agree(view.estimate, final)
         taken = self._singles(view, final) + self._sets(view)
+        if self._audited != self._version:
+            self._audit()
+            self._audited = self._version
         self._expire(final and not (agreed or taken))
         return self._selection()
 
@@ -476,6 +481,24 @@ class ConsensusMode(RobustMode):
                 return []
             excluded.append(min(rest, key=lambda gid: len(self._groups[gid].accepted)))
         return []
+
+    def _audit(self) -> None:
+        """After the accepted set changed: each provisional group, weakest first, against the map without it;
+        if most of it fails along a path only through groups with more loop closures, it is revoked.
+        A false group taken where the map was loose otherwise stays beside the true revisit that
+        came later (that one passed the loose map with it in) and both bend the map (Ring + 1000
+        group seed 3: 114 m)."""
+        for group in sorted((g for g in self._groups if g.provisional and g.accepted), key=lambda g: len(g.accepted)):
+            members = sorted(group.accepted)
+            rep = self._links[members[len(members) // 2]]
+            pose, covariance, via = self.paths.relative(rep.source, rep.target, {group.id})
+            if not via or any(len(self._groups[gid].accepted) <= len(members) for gid in via):
+                continue
+            failed = sum(self._against(self._links[i], rep, pose, covariance) > self.single_bound * self._scale
+                         for i in members)
+            if 2 * failed > len(members):
+                self.stats.audited += 1
+                self._revoke(group)
 
     def _against(self, link: Link, rep: Link, pose, covariance: np.ndarray) -> float:
         """chi2 of ``link`` against the map's rep.source -> rep.target moved to its own keyframes by
