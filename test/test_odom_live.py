@@ -98,3 +98,21 @@ def test_bad_odom_and_stamp_loop_closures_are_refused_and_the_map_goes_on(tmp_pa
     assert s["keyframes"] == POSES and s["ratio"] == pytest.approx(1.0, abs=0.05)
     assert s["map_to_odom_error"] < 1e-6
     assert s["pose_messages"] == len(list(sim.samples())) + 1  # one `pose` per accepted odom message
+
+
+def test_default_keyframes_correct_the_stamped_loop_closures(tmp_path):
+    """The node's own keyframe spacing (distance / angle) does not fall on the world's poses: every
+    loop closure by stamp is mapped to its nearest keyframe and corrected by the odometry between;
+    with 10 % false loop closures (dcs) the map is no worse than the world fed as keyframe edges."""
+    sim = robot_sim.RobotSim(make_world("synthetic_grid", POSES, 0.1, "random", 0), rate=20.0)
+    run = R.run(sim, "dcs", tmp_path)
+    assert run.finished and run.returncode == 0, run.log[-3000:]
+    assert "ERROR" not in run.log and "[WARN]" not in run.log, run.log[-3000:]
+    d = run.recording.diagnostics
+    assert int(d["keyframes"]) == R.expected_keyframes(sim) != POSES
+    assert d["stamp_loops_corrected"] == str(len(sim.loop_closures())) == d["loop_closures"]
+    s = R.scores(run, sim, "dcs")
+    print(f"\nodom input, dcs, default keyframes: path RMSE {s['path_rmse_m']:.4f} m, as keyframe edges "
+          f"{s['edges_rmse_m']:.4f} m, map_to_odom error {s['map_to_odom_error']:.1e}")
+    assert s["path_rmse_m"] <= 1.05 * s["edges_rmse_m"]
+    assert s["map_to_odom_error"] < 1e-6

@@ -57,3 +57,22 @@ def plot_paths(panels: Sequence[Tuple[str, Mapping[int, Pose], Sequence[Tuple[in
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_tracks(tracks: Sequence[Tuple[str, np.ndarray]], path: str, title: str = "") -> str:
+    """One panel of labelled (N, 2) tracks (e.g. map vs odom vs ground truth); writes a PNG at ``path``."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 6.0))
+    for (label, xy), style in zip(tracks, (dict(color="0.6", lw=2.5), dict(color="tab:orange", lw=1.0),
+                                           dict(color="tab:blue", lw=1.2))):
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        ax.plot(xy[:, 0], xy[:, 1], label=label, **style)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(True, lw=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -4,7 +4,9 @@ synthetic world + injected false loop closures -> rosbag2 MCAP bag (dataset_to_b
 backend_node (real rclpy, subprocess on a private ROS domain, loopback only) fed by play_bag
 --as-fast-as-possible, once per robust mode -> its path and accepted / rejected loop closures
 recorded -> a results table and a PNG of the optimized paths against ground truth with the
-accepted (green) / rejected (red) loop closures drawn. `--offline` runs the same stream through
+accepted (green) / rejected (red) loop closures drawn. Last stage: simulate_robot's robot (raw
+odom at 20 Hz, loop closures by stamp, 10 % false) drives backend_node's odom input for a short
+run faster than real time: RMSE and demo_robot.png (map vs odom vs ground truth). `--offline` runs the same stream through
 the same Backend in-process instead (no ROS).
 """
 from __future__ import annotations
@@ -144,6 +146,43 @@ def run_offline_modes(args: argparse.Namespace) -> Tuple[List[Dict[str, Any]], L
     return rows, panels, world.ground_truth
 
 
+def run_robot_stage(args: argparse.Namespace, out_dir: Path) -> Dict[str, Any]:
+    """The last stage: backend_node fed by simulate_robot's robot (raw odom at 20 Hz, loop closures by
+    stamp with false ones), a short run faster than real time; RMSE and a plot of map vs odom vs truth."""
+    from ..core.edges import pose_xy
+    from ..datasets import robot_sim
+    from ..evaluation.plots import plot_tracks
+    from . import robot_run
+    from .simulate_robot import make_world
+
+    world = make_world("synthetic_grid", args.robot_poses, args.robot_false_rate, "random", args.seed)
+    sim = robot_sim.RobotSim(world, rate=20.0)
+    info = robot_sim.summary(sim)
+    print(f"\nrobot: {info['poses']} poses over {info['seconds']:.0f} s at {args.robot_speedup:g}x, odom 20 Hz, "
+          f"{info['loop_closures']} loop closures by stamp ({info['false_loop_closures']} false), mode "
+          f"{args.robot_mode} ...", end=" ", flush=True)
+    run = robot_run.run(sim, args.robot_mode, out_dir / "logs" / "robot", speedup=args.robot_speedup,
+                        timeout=args.timeout)
+    if not run.finished:
+        print(f"did not finish (see {out_dir}/logs/robot)")
+        return {"finished": False}
+    row = robot_run.scores(run, sim, args.robot_mode)
+    print(f"path RMSE {row['path_rmse_m']:.3f} m (as keyframe edges {row['edges_rmse_m']:.3f} m), pose stream "
+          f"{row['pose_rmse_m']:.3f} m, map_to_odom * odom - pose {row['map_to_odom_error']:.1e}")
+    from msg_adapters.edges import msg_to_pose, msg_to_stamp
+
+    rec = run.recording
+    keyframe_times = [msg_to_stamp(m.header.stamp) for m in rec.keyframes]
+    tracks = [("ground truth", [pose_xy(sim.truth_at(t)) for t in keyframe_times]),
+              ("odom (dead reckoning)", [pose_xy(msg_to_pose(m.pose.pose, 2)) for m in rec.keyframes]),
+              (f"map ({args.robot_mode}, RMSE {row['path_rmse_m']:.2f} m)",
+               [pose_xy(p) for p in robot_run.poses_of(run).values()])]
+    row["plot"] = plot_tracks(tracks, str(out_dir / "demo_robot.png"), title="simulate_robot -> backend_node (odom input)")
+    (out_dir / "demo_robot.json").write_text(json.dumps(row, indent=1) + "\n")
+    print(f"plot: {row['plot']}")
+    return row
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--world", default="synthetic_grid", choices=sorted(synthetic.SYNTHETIC_NAMES))
@@ -154,10 +193,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--output", default="demo_output")
     ap.add_argument("--timeout", type=float, default=120.0, help="s to wait for the node to finish, per mode")
     ap.add_argument("--offline", action="store_true", help="in-process Backend instead of the live node")
+    ap.add_argument("--robot-poses", type=int, default=300, help="last stage: poses of the simulated robot's world")
+    ap.add_argument("--robot-speedup", type=float, default=20.0, help="last stage: times faster than real time")
+    ap.add_argument("--robot-false-rate", type=float, default=0.1, help="last stage: false loop closures per true one")
+    ap.add_argument("--robot-mode", default="sc", choices=sorted(MODES))
+    ap.add_argument("--no-robot", action="store_true", help="skip the last stage (simulate_robot -> backend_node)")
+    ap.add_argument("--robot-only", action="store_true", help="only the last stage")
     args = ap.parse_args(argv)
     out_dir = Path(args.output).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
 
+    if args.robot_only:
+        return 0 if run_robot_stage(args, out_dir).get("finished", True) else 1
     rows, panels, ground_truth = run_offline_modes(args) if args.offline else run_live_modes(args, out_dir)
     how = "offline" if args.offline else "live"
     print(f"\n{args.world} + {args.outliers} {args.policy} outliers (seed {args.seed}), {how}; "
@@ -168,7 +215,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                      title=f"{args.world} + {args.outliers} {args.policy} outliers ({how})") if panels else None
     print(f"\nresults: {out_dir / f'demo_results_{how}.json'}" + (f"\nplot: {png}" if png else ""))
     failed = [r["mode"] for r in rows if "rmse_m" not in r]
-    return 1 if failed else 0
+    robot_ok = True
+    if not args.offline and not args.no_robot:
+        robot_ok = run_robot_stage(args, out_dir).get("finished", True)
+    return 1 if failed or not robot_ok else 0
 
 
 if __name__ == "__main__":
