@@ -29,7 +29,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Set, Tuple
 
 import gtsam
 import numpy as np
@@ -199,7 +199,7 @@ class ConsensusMode(RobustMode):
         self._refresh_scale(view)
         self._register(view.estimate)
         agreed = self._agree(view.estimate, final)
-        taken = self._singles(view, final) + self._sets(view)
+        taken = self._singles(view, final) + self._sets(view, final)
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -228,6 +228,16 @@ class ConsensusMode(RobustMode):
         KNOWN_REDUNDANCY; with the prior at 30 dof instead of 5 it stayed near 1 that long and the
         first local outliers went in: Manhattan + 1000 local seed 3 3.39 m, Sphere2500 seed 3 1.48)."""
         return self.dof * len(self._in_graph) >= KNOWN_REDUNDANCY
+
+    def _waits(self, final: bool) -> Callable[[int], bool]:
+        """Whether a loop closure waits for the graph's noise: until the variance factor is known
+        (and the stream has not ended), short loops (within 2 windows, where local outliers are)
+        are not decided, alone or in a set: at the stated noise a local outlier fits (Sphere2500
+        + 1000 local seed 1: 11 went in, 4.41 m; local groups seed 3: 10, 2.36 m)."""
+        if final or self._scale_known():
+            return lambda index: False
+        reach = 2 * self.config["consensus.window"]
+        return lambda index: self._links[index].target - self._links[index].source <= reach
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call."""
@@ -283,12 +293,12 @@ class ConsensusMode(RobustMode):
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         scale = self.config["consensus.agree_scale"]
         reach = 2 * self.config["consensus.window"]
-        early = not (final or self._scale_known())
+        waits = self._waits(final)
         agreed = []
         for index, x in zip(candidates, chi2):
             link = self._links[index]
-            if early and link.target - link.source <= reach:
-                continue  # a short loop waits for the graph's noise: at the stated one a local outlier fits
+            if waits(index):
+                continue
             if x <= self.agree_bound * self._scale:
                 agreed.append(index)
                 continue
@@ -334,12 +344,13 @@ class ConsensusMode(RobustMode):
         self._open = still
 
     # ------------------------------------------------------------------ sets
-    def _sets(self, view: GraphView) -> List[int]:
+    def _sets(self, view: GraphView, final: bool) -> List[int]:
         """Open groups with a consistent set of enough support: what the map test passes goes in."""
         support = self.config["consensus.min_support"]
+        waits = self._waits(final)
         taken: List[int] = []
         for g in list(self._open):
-            pending = [i for i in g.members if self._state.get(i) is State.PENDING][-MAX_GROUP:]
+            pending = [i for i in g.members if self._state.get(i) is State.PENDING and not waits(i)][-MAX_GROUP:]
             if len(pending) < max(support, 2 * g.tried):
                 continue
             if g.best is None or any(self._state.get(i) is not State.PENDING for i in g.best):
@@ -412,10 +423,8 @@ class ConsensusMode(RobustMode):
         agree bound), each through the innovation test once, taken where the map is tight: a
         loop closure alone closing a long loop (Manhattan 327 -> 2907) that random, local and
         group outliers, metres off, never come near."""
-        reach = 2 * self.config["consensus.window"]
-        early = not (final or self._scale_known())
-        todo = [i for i in self._pending if i not in self._single_tested
-                and not (early and self._links[i].target - self._links[i].source <= reach)]
+        waits = self._waits(final)
+        todo = [i for i in self._pending if i not in self._single_tested and not waits(i)]
         if not todo:
             return []
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
