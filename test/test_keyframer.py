@@ -190,3 +190,13 @@ def test_the_simulated_robot_keyframed_on_its_step_gives_the_world_edges(world):
         assert (mine.source, mine.target) == (theirs.source, theirs.target)
         assert np.allclose(mine.measurement.matrix(), theirs.measurement.matrix(), atol=1e-9)
         assert np.allclose(mine.information, theirs.information, rtol=1e-6)
+
+
+def test_beyond_max_waiting_the_oldest_waiting_is_refused():
+    kf = Keyframer(2)
+    kf.offer(_sample(2, 10.0, 0.0))
+    resolver = StampResolver(kf, wait=5.0, max_waiting=2)
+    for k in range(3):
+        edges, refusals = resolver.offer(_loop(10.0, 20.0 + k, gtsam.Pose2()), now=0.0)
+    assert [r.reason for r in refusals] == ["stamp_wait_overflow"]
+    assert "10.0 -> 20.0:" in refusals[0].message and resolver.waiting() == 2  # the oldest went

@@ -95,7 +95,8 @@ def test_bad_odom_and_stamp_loop_closures_are_refused_and_the_map_goes_on(tmp_pa
     s = R.scores(run, sim, "gauss")
     print(f"\nodom input, gauss: path RMSE {s['path_rmse_m']:.4f} m, as keyframe edges {s['edges_rmse_m']:.4f} m, "
           f"pose stream {s['pose_rmse_m']:.3f} m, map_to_odom error {s['map_to_odom_error']:.1e}")
-    assert s["keyframes"] == POSES and s["ratio"] == pytest.approx(1.0, abs=0.05)
+    # the node's edges are the world's: the same graph, the same estimate (the issue asks 5 %)
+    assert s["keyframes"] == POSES and s["ratio"] == pytest.approx(1.0, abs=1e-3)
     assert s["map_to_odom_error"] < 1e-6
     assert s["pose_messages"] == len(list(sim.samples())) + 1  # one `pose` per accepted odom message
 
@@ -114,5 +115,52 @@ def test_default_keyframes_correct_the_stamped_loop_closures(tmp_path):
     s = R.scores(run, sim, "dcs")
     print(f"\nodom input, dcs, default keyframes: path RMSE {s['path_rmse_m']:.4f} m, as keyframe edges "
           f"{s['edges_rmse_m']:.4f} m, map_to_odom error {s['map_to_odom_error']:.1e}")
+    assert s["path_rmse_m"] <= 1.05 * s["edges_rmse_m"]
+    assert s["map_to_odom_error"] < 1e-6
+
+
+def _helix(n: int = 60, seed: int = 3):
+    """A small 3D world: two turns of a climbing helix (1 m steps), noisy odometry, and a loop
+    closure from each pose of the second turn to the pose below it."""
+    import gtsam
+
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.datasets.base import Dataset
+
+    rng = np.random.default_rng(seed)
+    per_turn = n // 2
+    radius = per_turn / (2 * math.pi)
+    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * math.pi * i / per_turn),
+                         np.array([radius * math.sin(2 * math.pi * i / per_turn),
+                                   radius * (1 - math.cos(2 * math.pi * i / per_turn)), 0.05 * i]))
+             for i in range(n)]
+    sigma = np.array([0.01, 0.01, 0.01, 0.03, 0.03, 0.03])  # GTSAM order: rot, trans
+    info = np.diag(1.0 / sigma ** 2)
+    edges, initial = [], {0: truth[0]}
+    for i in range(n - 1):
+        z = truth[i].between(truth[i + 1]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
+        edges.append(Edge(i, i + 1, z, info, EdgeKind.ODOMETRY))
+        initial[i + 1] = initial[i].compose(z)
+    for j in range(per_turn, n, 3):
+        i = j - per_turn
+        z = truth[i].between(truth[j]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
+        edges.append(Edge(i, j, z, info, EdgeKind.LOOP_CLOSURE))
+    return Dataset("helix", 3, edges, initial, dict(enumerate(truth)), True)
+
+
+def test_3d_odom_input(tmp_path):
+    """dim 3: keyframes from Pose3 odometry (distance / angle), loop closures by stamp corrected,
+    the path as accurate as the world fed as keyframe edges, map_to_odom * odom == pose."""
+    sim = robot_sim.RobotSim(_helix(), rate=10.0)
+    run = R.run(sim, "gauss", tmp_path, params={"dim": 3})
+    assert run.finished and run.returncode == 0, run.log[-3000:]
+    assert "ERROR" not in run.log and "[WARN]" not in run.log, run.log[-3000:]
+    d = run.recording.diagnostics
+    assert d["dim"] == "3" and int(d["keyframes"]) == R.expected_keyframes(sim, {"dim": 3})
+    assert d["loop_closures"] == str(len(sim.loop_closures())) and int(d["stamp_loops_corrected"]) > 0
+    assert d["odom_edges_from_growth"] == str(int(d["keyframes"]) - 1)
+    s = R.scores(run, sim, "gauss")
+    print(f"\nodom input, 3D helix, gauss: {s['keyframes']} keyframes, path RMSE {s['path_rmse_m']:.4f} m, as keyframe "
+          f"edges {s['edges_rmse_m']:.4f} m, map_to_odom error {s['map_to_odom_error']:.1e}")
     assert s["path_rmse_m"] <= 1.05 * s["edges_rmse_m"]
     assert s["map_to_odom_error"] < 1e-6

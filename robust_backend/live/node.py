@@ -4,9 +4,13 @@ Threads (see docs/node.md):
 * executor threads (a MultiThreadedExecutor): the two subscriptions and the diagnostics timer
   in one mutually exclusive group, the services in another. A subscription callback only
   converts what waits in both edge readers (msg_adapters) and appends it to the inbox, merged by
-  stamp, so a burst never waits for an iSAM2 update and DDS is always drained;
+  stamp, so a burst never waits for an iSAM2 update and DDS is always drained. The ``odom``
+  subscription and the stamp-retry timer are in the same group: the Keyframer and the
+  StampResolver (docs/front_end.md) are touched by one callback at a time; the odom callback
+  queues the odometry edges it makes and publishes ``pose`` (and /tf) itself;
 * one worker thread owning the Backend: it drains the inbox into :class:`LiveGraph` (validation,
-  hold buffer), folds settled groups into iSAM2 one at a time, and publishes what changed.
+  hold buffer), folds settled groups into iSAM2 one at a time, and publishes what changed
+  (``map_to_odom`` after every update).
   ``_lock`` guards the Backend against the services (~/save, ~/reset), which run between updates.
 """
 from __future__ import annotations
@@ -141,6 +145,7 @@ class BackendNode(Node):
         self.resolver = StampResolver(self.keyframer, float(self.values["keyframe.stamp_wait"]),
                                       int(self.values["keyframe.max_waiting"]))
         self._map_to_odom: Optional[Any] = None  # T_map_odom (the worker sets it after an update)
+        self._odom_lock = threading.Lock()  # the keyframer and resolver against ~/reset (another group)
         self._lock = threading.Lock()  # the Backend and LiveGraph
         self._stats_lock = threading.Lock()  # counters and the status snapshot
         self.inbox = Inbox()
@@ -169,7 +174,8 @@ class BackendNode(Node):
         self.worker = threading.Thread(target=self._work, name="backend_worker", daemon=True)
         self.get_logger().info(
             f"mode {self.mode_name}, dim {self.dim}, update every {settings.update_every} keyframes; "
-            f"listening on {self.resolve_topic_name('odometry_edges')} and {self.resolve_topic_name('loop_closures')}")
+            f"listening on {self.resolve_topic_name('odometry_edges')} and {self.resolve_topic_name('loop_closures')} "
+            f"(or raw odometry on {self.resolve_topic_name('odom')})")
 
     # ------------------------------------------------------------ setup
     def _declare_parameters(self) -> Dict[str, Any]:
@@ -319,7 +325,8 @@ class BackendNode(Node):
         """``odom`` callback: keyframes and odometry edges (Keyframer), waiting loop closures by stamp
         tried again, then ``pose`` (and /tf) with the current map correction. Never raises."""
         try:
-            self._take_odom(msg)
+            with self._odom_lock:
+                self._take_odom(msg)
         except Exception as err:  # never raise out of a callback
             self._count("bad_message")
             self.get_logger().warning(f"refused odom message: {type(err).__name__}: {err} [bad_message]")
@@ -366,12 +373,14 @@ class BackendNode(Node):
             self.get_logger().warning(f"refused loop_closure {msg.header.frame_id!r} -> {msg.child_frame_id!r}: "
                                       f"{err} [{err.reason}]")
             return
-        self._queue_resolved(*self.resolver.offer(loop, time.monotonic()))
+        with self._odom_lock:
+            self._queue_resolved(*self.resolver.offer(loop, time.monotonic()))
 
     def _retry_stamped(self) -> None:
         """Timer: loop closures by stamp that wait are tried again (and expire)."""
-        if self.resolver.waiting():
-            self._queue_resolved(*self.resolver.retry(time.monotonic()))
+        with self._odom_lock:
+            if self.resolver.waiting():
+                self._queue_resolved(*self.resolver.retry(time.monotonic()))
 
     def _queue_resolved(self, edges: List[Edge], refusals: List[Refusal]) -> None:
         for edge in edges:
@@ -729,7 +738,7 @@ class BackendNode(Node):
         return self._guarded("reset", self._reset_unsafe, response)
 
     def _reset_unsafe(self, response):
-        with self._lock:
+        with self._odom_lock, self._lock:
             self.inbox.take(0.0)
             self.backend.reset()
             self.live.reset()

@@ -133,13 +133,14 @@ def _stamp(msg: Any) -> int:
 
 
 def path_rmse(run: RobotRun, sim: robot_sim.RobotSim, dim: int = 2) -> float:
-    """RMSE of the final path's keyframes against the ground truth at their times."""
-    from msg_adapters.edges import msg_to_pose, msg_to_stamp
+    """RMSE of the final path's keyframes against the ground truth at their times. The times come
+    from the `keyframes` announcements: the path stamps keyframe 0 with the first odometry edge's
+    time (the Backend's convention, made for edge input where keyframe 0's own time is not sent)."""
+    from msg_adapters.edges import msg_to_stamp
 
-    path = run.recording.paths[-1][1]
-    est = {i: msg_to_pose(p.pose, dim) for i, p in enumerate(path.poses)}
-    truth = {i: sim.truth_at(msg_to_stamp(p.header.stamp)) for i, p in enumerate(path.poses)}
-    return position_rmse(est, truth)
+    times = {int(m.child_frame_id): msg_to_stamp(m.header.stamp) for m in run.recording.keyframes}
+    est = poses_of(run, dim)
+    return position_rmse(est, {i: sim.truth_at(times[i]) for i in est if i in times})
 
 
 def pose_rmse(run: RobotRun, sim: robot_sim.RobotSim, dim: int = 2) -> float:
@@ -166,19 +167,20 @@ def correction_error(run: RobotRun, dim: int = 2) -> float:
 def offline_rmse(sim: robot_sim.RobotSim, mode: str) -> float:
     """The same world fed as keyframe edges through the same Backend offline (what the live edge
     topics reproduce to 1e-6, test_node_live), RMSE against ground truth."""
-    result = run_stream(world_stream(sim), mode, BackendSettings())
+    result = run_stream(world_stream(sim), mode, BackendSettings(dim=sim.world.dim))
     return position_rmse(result.poses, sim.world.ground_truth)
 
 
 def scores(run: RobotRun, sim: robot_sim.RobotSim, mode: str) -> Dict[str, Any]:
     """The numbers one run is judged by."""
     d = run.recording.diagnostics or {}
-    live = path_rmse(run, sim)
+    dim = sim.world.dim
+    live = path_rmse(run, sim, dim)
     offline = offline_rmse(sim, mode)
     return {"mode": mode, "poses": sim.n, "keyframes": int(d.get("keyframes", 0)),
             "loop_closures": len(sim.loop_closures()), "path_rmse_m": live, "edges_rmse_m": offline,
-            "ratio": live / offline if offline else math.nan, "pose_rmse_m": pose_rmse(run, sim),
-            "map_to_odom_error": correction_error(run), "pose_messages": len(run.recording.poses),
+            "ratio": live / offline if offline else math.nan, "pose_rmse_m": pose_rmse(run, sim, dim),
+            "map_to_odom_error": correction_error(run, dim), "pose_messages": len(run.recording.poses),
             "drive_s": run.seconds}
 
 
