@@ -108,6 +108,23 @@ def test_quick_protocol_trials():
     assert all(k.dataset == "manhattan" for k in order[8 * n:])
 
 
+def test_consensus_protocol_counts_and_its_table():
+    """Issue 22's matrix: 5 sets x (1 + 2 counts x 4 policies x 3 seeds) + 43 real sets per mode; the
+    report's table divides the seeds' mean RMSE by gauss's outlier-free one and marks a cell above 5 %."""
+    specs = sweep.expand(sweep.CONSENSUS, modes=["consensus"], stand_ins=False)
+    assert len(specs) == 5 * (1 + 2 * 4 * 3) + 43
+    assert {s.key.seed for s in specs if s.key.dataset == "sphere2500" and s.key.outliers} == {1, 2, 3}
+    rows = [("gauss", 0, "", 1.0), ("consensus", 0, "", 1.0), ("consensus", 100, "local", 1.02),
+            ("consensus", 100, "local", 1.10), ("consensus", 100, "random", 1.01)]
+    records = [{"dataset": "manhattan", "mode": m, "outliers": n, "policy": p, "rmse_m": r, "params": {}}
+               for m, n, p, r in rows]
+    ratios = report.vs_outlier_free(report.medians_by_outliers(records, np.mean))
+    assert ratios["Manhattan"]["local"]["consensus"][100] == pytest.approx(1.06)
+    table = report.table_vs_outlier_free(ratios)
+    assert "(1 of 2 cells within 5 %)" in table
+    assert "| local | consensus | 1.060 **over** |" in table and "| random | consensus | 1.010 |" in table
+
+
 def test_quick_protocol_uses_stand_ins_without_data(tmp_path):
     messages = []
     specs = sweep.expand(sweep.QUICK, data_dir=str(tmp_path), warn=messages.append)

@@ -17,7 +17,7 @@ import os
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -274,8 +274,10 @@ def failures(records: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def medians_by_outliers(records: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, Dict[str, Dict[int, float]]]]:
-    """row -> policy -> mode -> outliers -> median RMSE (0 outliers shared by every policy)."""
+def medians_by_outliers(records: Sequence[Mapping[str, Any]],
+                        statistic: Callable[[List[float]], float] = np.median) -> Dict[str, Dict[str, Dict[str, Dict[int, float]]]]:
+    """row -> policy -> mode -> outliers -> median RMSE (0 outliers shared by every policy); another
+    ``statistic`` of the seeds' RMSE (np.mean: :func:`table_vs_outlier_free`) on request."""
     vals: Dict[Tuple[str, str, str, int], List[float]] = defaultdict(list)
     noisy_groups = {paper.group_of(r["dataset"]) for r in records if r["outliers"] > 0}
     policies: Dict[str, set] = defaultdict(set)
@@ -292,8 +294,51 @@ def medians_by_outliers(records: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[
     out: Dict[str, Dict[str, Dict[str, Dict[int, float]]]] = {}
     for (g, pol, mode, n), v in vals.items():
         if v:
-            out.setdefault(g, {}).setdefault(pol, {}).setdefault(mode, {})[n] = float(np.median(v))
+            out.setdefault(g, {}).setdefault(pol, {}).setdefault(mode, {})[n] = float(statistic(v))
     return out
+
+
+#: A cell of :func:`table_vs_outlier_free` passes within this ratio of the outlier-free optimum.
+WITHIN = 1.05
+
+
+def vs_outlier_free(means: Mapping[str, Mapping[str, Mapping[str, Mapping[int, float]]]]
+                    ) -> Dict[str, Dict[str, Dict[str, Dict[int, float]]]]:
+    """row -> policy -> mode -> outliers -> mean RMSE over the seeds / the outlier-free optimum
+    (gauss with 0 outliers when the results have it, else the mode's own 0-outlier run)."""
+    out: Dict[str, Dict[str, Dict[str, Dict[int, float]]]] = {}
+    for g, by_policy in means.items():
+        for pol, by_mode in by_policy.items():
+            for mode, by_n in by_mode.items():
+                optimum = by_policy.get("gauss", {}).get(0, by_n.get(0))
+                if not optimum:
+                    continue
+                for n, rmse in by_n.items():
+                    if n > 0:
+                        out.setdefault(g, {}).setdefault(pol, {}).setdefault(mode, {})[n] = rmse / optimum
+    return out
+
+
+def table_vs_outlier_free(ratios: Mapping[str, Mapping[str, Mapping[str, Mapping[int, float]]]]) -> str:
+    """Issue 22's check: mean RMSE over the seeds against the outlier-free optimum, each cell;
+    **over** where it is above WITHIN."""
+    if not ratios:
+        return ""
+    cells_in = [r for g in ratios.values() for p in g.values() for m in p.values() for r in m.values()]
+    within = sum(r <= WITHIN for r in cells_in)
+    lines = [f"## Mean RMSE over the seeds / the outlier-free optimum ({within} of {len(cells_in)} cells "
+             f"within {100 * (WITHIN - 1):.0f} %)", ""]
+    for g in sorted(ratios, key=_group_sort):
+        counts = sorted({n for pol in ratios[g].values() for m in pol.values() for n in m})
+        lines += [f"### {g}", "", "| policy | mode | " + " | ".join(str(n) for n in counts) + " |",
+                  "|---|---|" + "---:|" * len(counts)]
+        for pol in sorted(ratios[g], key=_policy_sort):
+            for mode in sorted(ratios[g][pol], key=_mode_sort):
+                m = ratios[g][pol][mode]
+                lines.append(f"| {pol} | {mode} | " + " | ".join(
+                    "-" if n not in m else (f"{m[n]:.3f}" + (" **over**" if m[n] > WITHIN else "")) for n in counts) + " |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def table_by_outliers(med: Mapping[str, Mapping[str, Mapping[str, Mapping[int, float]]]]) -> str:
@@ -447,6 +492,7 @@ def report(results_jsonl: os.PathLike | str, out_dir: os.PathLike | str,
     med = medians_by_outliers(records)
     t3, t4, tb = table_iii(stats), table_iv(stats), table_by_outliers(med)
     ta, tf, tm = table_accepted(stats), failures(records), table_mean_error(stats)
+    tv = table_vs_outlier_free(vs_outlier_free(medians_by_outliers(records, np.mean)))
     t3 = "\n".join(t for t in (t3, tm) if t)
     (out / "table_iii.md").write_text(t3)
     (out / "table_iv.md").write_text(t4)
@@ -456,6 +502,6 @@ def report(results_jsonl: os.PathLike | str, out_dir: os.PathLike | str,
     head = [f"# Evaluation report: `{Path(results_jsonl).name}`", "",
             f"{len(records)} trials, {total:.0f} s of trial time in all.", ""]
     images = ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
-    body = "\n".join(t for t in (t3, t4, ta, tb, tf) if t)
+    body = "\n".join(t for t in (t3, t4, ta, tb, tv, tf) if t)
     (out / "report.md").write_text("\n".join(head) + "\n" + body + "\n" + "\n".join(images))
     return [out / "report.md", out / "table_iii.md", out / "table_iv.md"] + plots

@@ -18,6 +18,7 @@ Protocols (:data:`PROTOCOLS`):
   41 Bicocca variants as they are. RRR uses Table II's per-dataset rates (odometry rate 0 on
   Manhattan, Ring, RingCity) and, as in the paper, one seed per pairing on City10000.
 * ``quick``: a subset for a 2-core machine in under an hour, all modes (see :data:`QUICK`).
+* ``consensus``: issue 22's matrix for one mode everywhere (see :data:`CONSENSUS`).
 
 The 0-outlier trial does not depend on policy or seed, so it runs once per (dataset, mode);
 the report counts it once per (policy, seed) pairing, as the paper's 720 trials do.
@@ -158,7 +159,15 @@ QUICK = Protocol("quick", (
 ), "Manhattan x 4 policies x {100, 1000 (not RRR)} x seed 1; Ring, RingCity, Bovisa-04/06, "
    "3 Bicocca variants; no City10000")
 
-PROTOCOLS: Dict[str, Protocol] = {p.name: p for p in (PAPER, QUICK)}
+#: Issue 22's check of one mode everywhere (``--modes consensus gauss``): the five synthetic sets x
+#: {0, 100, 1000} outliers x the 4 policies x seeds 1-3 (the report's table of mean RMSE against
+#: the outlier-free optimum), the real sets as they are.
+CONSENSUS = Protocol("consensus", (
+    Part(("manhattan", "city10000", "ring", "ringcity", "sphere2500"), (0, 100, 1000), OUTLIER_POLICIES, (1, 2, 3)),
+    Part(("bovisa04", "bovisa06") + BICOCCA),
+), "five synthetic sets x {0, 100, 1000} x 4 policies x seeds 1-3; Bovisa-04/06, 41 Bicocca variants")
+
+PROTOCOLS: Dict[str, Protocol] = {p.name: p for p in (PAPER, QUICK, CONSENSUS)}
 
 #: What a protocol runs instead of a benchmark set whose files are absent (a fresh machine):
 #: the project's own worlds with the same outlier axes; other absent sets are left out.
