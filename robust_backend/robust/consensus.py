@@ -476,7 +476,8 @@ class ConsensusMode(RobustMode):
             passed = [i for i in members
                       if self._against(self._links[i], rep, pose, covariance) <= self.single_bound * self._scale]
             loose = self._loose(covariance)
-            need = self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
+            # revoking takes more than accepting: against a loose path, twice the loose support
+            need = 2 * self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
             if excluded and len(passed) >= need:
                 if any(len(self._groups[gid].accepted) >= len(passed) for gid in excluded):
                     return []
