@@ -18,6 +18,7 @@ from msg_adapters.edges import edge_to_odometry  # noqa: E402
 from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.core.edges import Edge, EdgeKind  # noqa: E402
 from robust_backend.live import node as N  # noqa: E402
+from robust_backend.live.keyframer import Keyframer  # noqa: E402
 
 
 class FakeReader:
@@ -43,12 +44,13 @@ def _msg(source: int, target: int, stamp: float, kind: EdgeKind):
 
 
 def _fake_node(odometry: List, loops: List):
-    fake = types.SimpleNamespace(dim=2, counters=Counter(), inbox=N.Inbox(),
+    fake = types.SimpleNamespace(dim=2, counters=Counter(), inbox=N.Inbox(), keyframer=Keyframer(2), _edge_odometry=False,
                                  _edge_subscriptions={EdgeKind.ODOMETRY: FakeReader(odometry),
                                                       EdgeKind.LOOP_CLOSURE: FakeReader(loops)})
     fake.get_logger = lambda: logging.getLogger("test_node_intake")
     fake._count = lambda reason: fake.counters.update([reason])
     fake._convert = types.MethodType(N.BackendNode._convert, fake)
+    fake._one_odometry_input = types.MethodType(N.BackendNode._one_odometry_input, fake)
     fake._waiting = types.MethodType(N.BackendNode._waiting, fake)
     return fake
 

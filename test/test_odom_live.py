@@ -64,6 +64,7 @@ def _bad_inputs(sim: robot_sim.RobotSim, types, position: int):
         ("stamp_too_old", "loop_closures", stamped(stamp_name(sim.t0 - 100.0), stamp_name(t - 1.0))),
         ("stamp_too_new", "loop_closures", stamped(stamp_name(sim.t0 + 1.0), stamp_name(t + 1.0e5))),
         ("bad_stamp_name", "loop_closures", stamped("@12.5 s", stamp_name(t - 1.0))),
+        ("mixed_odometry", "odometry_edges", stamped("3", "4")),  # an odometry edge beside the odom input
     ]
 
 

@@ -146,6 +146,7 @@ class BackendNode(Node):
                                       int(self.values["keyframe.max_waiting"]))
         self._map_to_odom: Optional[Any] = None  # T_map_odom (the worker sets it after an update)
         self._odom_lock = threading.Lock()  # the keyframer and resolver against ~/reset (another group)
+        self._edge_odometry = False  # odometry_edges has fed the graph: the odom input is refused (and back)
         self._lock = threading.Lock()  # the Backend and LiveGraph
         self._stats_lock = threading.Lock()  # counters and the status snapshot
         self.inbox = Inbox()
@@ -309,6 +310,8 @@ class BackendNode(Node):
             return None
         try:
             edge = odometry_to_edge(msg, self.dim, kind)
+            if kind is EdgeKind.ODOMETRY:
+                self._one_odometry_input(from_odom=False)
         except AdapterError as err:
             self._count(err.reason)
             self.get_logger().warning(
@@ -331,8 +334,20 @@ class BackendNode(Node):
             self._count("bad_message")
             self.get_logger().warning(f"refused odom message: {type(err).__name__}: {err} [bad_message]")
 
+    def _one_odometry_input(self, from_odom: bool) -> None:
+        """AdapterError (mixed_odometry) when the other odometry input already feeds the graph: both
+        number keyframes from 0, so mixing them would tie unrelated keyframes together."""
+        if from_odom and self._edge_odometry:
+            raise AdapterError("mixed_odometry", "odometry_edges already feeds the graph; use one odometry input")
+        if not from_odom:
+            if self.keyframer.keyframes:
+                raise AdapterError("mixed_odometry", "the odom input already makes the keyframes; use one odometry "
+                                                     "input")
+            self._edge_odometry = True
+
     def _take_odom(self, msg: Odometry) -> None:
         try:
+            self._one_odometry_input(from_odom=True)
             sample = odometry_to_sample(msg, self.dim)
             keyframe, edge = self.keyframer.offer(sample)
         except (AdapterError, OdomRefused) as err:
@@ -745,6 +760,7 @@ class BackendNode(Node):
             self.keyframer = Keyframer(self.dim, self.keyframer.settings)  # ids start at 0 again
             self.resolver = StampResolver(self.keyframer, self.resolver.wait, self.resolver.max_waiting)
             self._map_to_odom = None
+            self._edge_odometry = False
             self._announced.clear()
             self.update_seconds.clear()
             with self._stats_lock:

@@ -218,7 +218,8 @@ class Ros:
         return self.odometry_pub, self.loop_pub
 
     def odom_publishers(self, depth: int = 1000):
-        """Publishers of a robot: ``odom`` (raw odometry) and ``loop_closures`` (by stamp), reliable."""
+        """Publishers of a robot: ``odom`` (raw odometry) and ``loop_closures`` (by stamp), reliable;
+        also ``odometry_edges`` (a test's wrong input beside ``odom``)."""
         from nav_msgs.msg import Odometry
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -226,7 +227,8 @@ class Ros:
                          durability=DurabilityPolicy.VOLATILE)
         self.odom_pub = self.node.create_publisher(Odometry, "odom", qos)
         self.loop_pub = self.node.create_publisher(Odometry, "loop_closures", qos)
-        return self.odom_pub, self.loop_pub
+        self.odometry_pub = self.node.create_publisher(Odometry, "odometry_edges", qos)
+        return self.odom_pub, self.loop_pub, self.odometry_pub
 
     def wait_for_node(self, timeout: float = 20.0) -> None:
         """Until the node's subscriptions and publishers are matched with ours (both directions)."""

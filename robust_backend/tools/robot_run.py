@@ -65,7 +65,7 @@ def run(sim: robot_sim.RobotSim, mode: str, workdir: Path, params: Optional[Dict
     n_lc = len(sim.loop_closures()) if n_lc is None else n_lc
     try:
         ros = H.Ros(domain)
-        pubs = dict(zip(("odom", "loop_closures"), ros.odom_publishers(depth=100000)))
+        pubs = dict(zip(("odom", "loop_closures", "odometry_edges"), ros.odom_publishers(depth=100000)))
         ros.wait_for_node()
         by_position = {}
         for position, topic, msg in inserts:
@@ -77,7 +77,7 @@ def run(sim: robot_sim.RobotSim, mode: str, workdir: Path, params: Optional[Dict
             for t, m in by_position.get(count[0], []):
                 pubs[t].publish(m)
             count[0] += 1
-            if topic in pubs:
+            if topic in pubs:  # (not ground_truth)
                 if topic == "odom":
                     sent[_stamp(msg)] = time.monotonic()
                 pubs[topic].publish(msg)
