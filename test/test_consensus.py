@@ -164,3 +164,20 @@ def test_consistent_set_finds_the_run_beside_a_parallel_group():
 def test_bad_parameters_are_clear_errors(params, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
         make_mode("consensus", 2, params)
+
+
+def test_short_loops_everywhere_do_not_wait_for_ever():
+    """Sphere400: every loop closure spans 20 keyframes (a "short loop", which waits for the graph's
+    noise); outlier-free, consensus must still take all 380 (a wait without bound took 43)."""
+    from robust_backend.datasets import catalogue
+    from robust_backend.evaluation.run import run_stream
+
+    try:
+        world = catalogue.load("sphere400")
+    except catalogue.DatasetNotFound as exc:
+        if isinstance(exc, catalogue.UnknownDataset):
+            raise
+        pytest.skip(f"needs {exc}")
+    out = run_stream(robot_stream(world), "consensus", BackendSettings(dim=3), {})
+    assert out.result.loop_closures == 380
+    assert out.result.accepted == 380

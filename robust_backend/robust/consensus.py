@@ -81,6 +81,8 @@ MAX_GROUP = 40
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
 KNOWN_REDUNDANCY = 30
+#: A short loop waits for the noise at most this many windows after its newer keyframe.
+WAIT_WINDOWS = 10
 #: The variance factor's lower bound (a graph of few, exact loop closures shows almost none).
 SCALE_FLOOR = 0.1
 #: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
@@ -232,12 +234,16 @@ class ConsensusMode(RobustMode):
     def _waits(self, final: bool) -> Callable[[int], bool]:
         """Whether a loop closure waits for the graph's noise: until the variance factor is known
         (and the stream has not ended), short loops (within 2 windows, where local outliers are)
-        are not decided, alone or in a set: at the stated noise a local outlier fits (Sphere2500
-        + 1000 local seed 1: 11 went in, 4.41 m; local groups seed 3: 10, 2.36 m)."""
+        are not decided, alone or in a set, for at most WAIT_WINDOWS windows (their groups stay
+        open meanwhile): at the stated noise a local outlier fits (Sphere2500 + 1000 local seed 1:
+        11 went in, 4.41 m; local groups seed 3: 10, 2.36 m). Bounded: where every loop is short
+        (Sphere400's span 20) the noise would never be known (43 of 380 taken)."""
         if final or self._scale_known():
             return lambda index: False
         reach = 2 * self.config["consensus.window"]
-        return lambda index: self._links[index].target - self._links[index].source <= reach
+        limit = self.chain.newest() - WAIT_WINDOWS * self.config["consensus.window"]
+        return lambda index: (self._links[index].target - self._links[index].source <= reach
+                              and self._links[index].target > limit)
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call."""
@@ -333,8 +339,10 @@ class ConsensusMode(RobustMode):
         newest = self.chain.newest()
         window = self.config["consensus.window"]
         still = []
+        waits = self._waits(everything)
         for g in self._open:
-            if not everything and newest <= g.newer[1] + window:
+            if not everything and (newest <= g.newer[1] + window
+                                   or any(self._state.get(i) is State.PENDING and waits(i) for i in g.members)):
                 still.append(g)
                 continue
             for index in g.members:
