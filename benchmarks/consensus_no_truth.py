@@ -1,0 +1,95 @@
+"""A mode on the sets without ground truth, with random outliers, against the set's own outlier-free optimum: objective ratio and RMSE to it (JSON).
+
+Issue 22 item 4 ("Intel, garage and the other sets without ground truth, with 1000 random outliers:
+within 5 % of their own outlier-free optimum"). Per set: `gauss` on the outlier-free stream through
+the Backend (its estimate is the optimum: `convergence.py` checks it against batch LM), then the mode
+on the stream with the outliers. The mode's estimate is scored on the outlier-free graph (the
+odometry and the true loop closures, GTSAM's error): ``objective_ratio`` = that error / the
+optimum's, ``within`` when at most 1.05; ``rmse_to_optimum_m`` the position RMSE between the two
+estimates (same anchor, no alignment). Prints one JSON object {"mode", "outliers", "results": [...]}.
+
+    python benchmarks/consensus_no_truth.py [--sets intel garage csail mit ...] [--mode consensus]
+                                            [--outliers 1000] [--policy random] [--seeds 1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any, Dict, List
+
+import gtsam
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from convergence import batch_problem  # noqa: E402  (the same factors as the Backend's)
+
+from robust_backend.core.graph import BackendSettings  # noqa: E402
+from robust_backend.evaluation.metrics import position_rmse  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers  # noqa: E402
+from robust_backend.robust.base import pose_key  # noqa: E402
+
+#: The outlier-free sets of ../shared/datasets without ground truth (convergence.OUTLIER_FREE
+#: less those with it and the second copies).
+NO_TRUTH = ("intel", "csail", "mit", "garage", "sphere400", "torus", "ais2klinik", "cubicle", "grid3d_small",
+            "sphere_bignoise")
+#: A run passes at most this far above the optimum's objective.
+WITHIN = 1.05
+
+
+def _values(poses: Dict[int, Any]) -> gtsam.Values:
+    values = gtsam.Values()
+    for k, pose in poses.items():
+        values.insert(pose_key(k), pose)
+    return values
+
+
+def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None) -> Dict[str, Any]:
+    """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the clean graph."""
+    dataset = load_dataset(name, data)
+    settings = BackendSettings(dim=dataset.dim)
+    clean = run_stream(dataset_input(dataset, 0, policy, 0, 10).stream, "gauss", settings, {})
+    graph, _ = batch_problem(clean.backend.arrivals, dataset.dim, settings.prior_sigma)
+    optimum = float(graph.error(_values(clean.poses)))
+    noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, False, seed), outliers, policy, seed, 10)
+    began = time.perf_counter()
+    run = run_stream(noisy.stream, mode, settings, {})
+    seconds = time.perf_counter() - began
+    complete = set(run.poses) >= set(clean.poses)
+    objective = float(graph.error(_values({k: run.poses[k] for k in clean.poses if k in run.poses}))) if complete else float("inf")
+    ratio = objective / optimum if optimum > 0 else (1.0 if objective <= 1e-9 else float("inf"))
+    false = set(noisy.stream.false_loop_closure_ordinals)
+    taken = {k for k, a in run.accepted.items() if a}
+    return {"set": dataset.name, "seed": seed, "poses": len(clean.poses), "optimum_objective": optimum,
+            "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
+            "rmse_to_optimum_m": position_rmse(run.poses, clean.poses), "false_accepted": len(taken & false),
+            "true_rejected": len(set(run.accepted) - taken - false), "time_s": seconds,
+            "gauss_clean_time_s": clean.result.time_s}
+
+
+def main(argv: List[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sets", nargs="+", default=list(NO_TRUTH))
+    p.add_argument("--mode", default="consensus")
+    p.add_argument("--outliers", type=int, default=1000)
+    p.add_argument("--policy", default="random")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--data", default=None, help="data directory (default: ../shared/datasets)")
+    a = p.parse_args(argv)
+    results = []
+    for name in a.sets:
+        for seed in a.seeds:
+            r = score(name, a.mode, a.outliers, a.policy, seed, a.data)
+            print(f"{r['set']} seed {seed}: objective x{r['objective_ratio']:.3f}, {r['rmse_to_optimum_m']:.3f} m "
+                  f"from the optimum, {r['false_accepted']} false accepted, {r['time_s']:.1f} s", file=sys.stderr)
+            results.append(r)
+    within = sum(r["within"] for r in results)
+    print(json.dumps({"mode": a.mode, "outliers": a.outliers, "policy": a.policy, "within": within,
+                      "trials": len(results), "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
