@@ -328,31 +328,30 @@ def table_vs_outlier_free(ratios: Mapping[str, Mapping[str, Mapping[str, Mapping
     within = sum(r <= WITHIN for r in cells_in)
     lines = [f"## Mean RMSE over the seeds / the outlier-free optimum ({within} of {len(cells_in)} cells "
              f"within {100 * (WITHIN - 1):.0f} %)", ""]
-    for g in sorted(ratios, key=_group_sort):
-        counts = sorted({n for pol in ratios[g].values() for m in pol.values() for n in m})
+    return "\n".join(lines + _policy_tables(ratios, lambda m, n: "-" if n not in m else (
+        f"{m[n]:.3f}" + (" **over**" if m[n] > WITHIN else ""))))
+
+
+def _policy_tables(nested: Mapping[str, Mapping[str, Mapping[str, Mapping[int, float]]]],
+                   cell: Callable[[Mapping[int, float], int], str]) -> List[str]:
+    """Markdown lines: per row a table of policy x mode against the outlier counts, ``cell``
+    formatting one mode's value at one count."""
+    lines: List[str] = []
+    for g in sorted(nested, key=_group_sort):
+        counts = sorted({n for pol in nested[g].values() for m in pol.values() for n in m})
         lines += [f"### {g}", "", "| policy | mode | " + " | ".join(str(n) for n in counts) + " |",
                   "|---|---|" + "---:|" * len(counts)]
-        for pol in sorted(ratios[g], key=_policy_sort):
-            for mode in sorted(ratios[g][pol], key=_mode_sort):
-                m = ratios[g][pol][mode]
-                lines.append(f"| {pol} | {mode} | " + " | ".join(
-                    "-" if n not in m else (f"{m[n]:.3f}" + (" **over**" if m[n] > WITHIN else "")) for n in counts) + " |")
+        for pol in sorted(nested[g], key=_policy_sort):
+            for mode in sorted(nested[g][pol], key=_mode_sort):
+                m = nested[g][pol][mode]
+                lines.append(f"| {pol} | {mode} | " + " | ".join(cell(m, n) for n in counts) + " |")
         lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def table_by_outliers(med: Mapping[str, Mapping[str, Mapping[str, Mapping[int, float]]]]) -> str:
     lines = ["## Median RMSE [m] by policy and number of outliers (the numbers behind Fig. 4, bottom)", ""]
-    for g in sorted(med, key=_group_sort):
-        counts = sorted({n for pol in med[g].values() for m in pol.values() for n in m})
-        lines += [f"### {g}", "", "| policy | mode | " + " | ".join(str(n) for n in counts) + " |",
-                  "|---|---|" + "---:|" * len(counts)]
-        for pol in sorted(med[g], key=_policy_sort):
-            for mode in sorted(med[g][pol], key=_mode_sort):
-                m = med[g][pol][mode]
-                lines.append(f"| {pol} | {mode} | " + " | ".join(_f(m.get(n)) for n in counts) + " |")
-        lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + _policy_tables(med, lambda m, n: _f(m.get(n))))
 
 
 # ------------------------------------------------------------------------------------ plots

@@ -148,6 +148,8 @@ class ConsensusMode(RobustMode):
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
+        #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
+        self.reach = 2 * self.config["consensus.window"]
         self.chain = OdometryChain(dim, {"rrr.chi2_quantile": self.quantile})  # dead reckoning, composed odometry
         self.paths = MapPaths(self.chain)
         self.residuals = Residuals(dim)  # every registered loop closure
@@ -240,7 +242,7 @@ class ConsensusMode(RobustMode):
         (Sphere400's span 20) the noise would never be known (43 of 380 taken)."""
         if final or self._scale_known():
             return lambda index: False
-        reach = 2 * self.config["consensus.window"]
+        reach = self.reach
         limit = self.chain.newest() - WAIT_WINDOWS * self.config["consensus.window"]
         return lambda index: (self._links[index].target - self._links[index].source <= reach
                               and self._links[index].target > limit)
@@ -298,7 +300,7 @@ class ConsensusMode(RobustMode):
         touched = self._touched_ordinals()
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         scale = self.config["consensus.agree_scale"]
-        reach = 2 * self.config["consensus.window"]
+        reach = self.reach
         waits = self._waits(final)
         agreed = []
         for index, x in zip(candidates, chi2):
@@ -327,7 +329,7 @@ class ConsensusMode(RobustMode):
         """Sorted keyframe ordinals the accepted revisits (spanning more than 2 windows) touch,
         rebuilt when the accepted set changed."""
         if self._touched[0] != self._version:
-            reach = 2 * self.config["consensus.window"]
+            reach = self.reach
             ends = {end for i, s in self._state.items() if s is State.ACCEPTED
                     and self._links[i].target - self._links[i].source > reach
                     for end in (self._links[i].source, self._links[i].target)}
