@@ -9,7 +9,11 @@ optimum's, ``within`` when at most 1.05; ``rmse_to_optimum_m`` the position RMSE
 estimates (same anchor, no alignment). Prints one JSON object {"mode", "outliers", "results": [...]}.
 
     python benchmarks/consensus_no_truth.py [--sets intel garage csail mit ...] [--mode consensus]
-                                            [--outliers 1000] [--policy random] [--seeds 1]
+                                            [--outliers 1000 | --rates 0.5 1 2] [--policy random] [--seeds 1]
+
+``--rates`` gives the outliers as a share of the set's true loop closures (item 4's high rates:
+`--sets manhattan intel --rates 0.5 1 2 --seeds 1 2 3 4 5`); the JSON then counts, per set and rate,
+the share of seeds within 5 %.
 """
 from __future__ import annotations
 
@@ -46,9 +50,13 @@ def _values(poses: Dict[int, Any]) -> gtsam.Values:
     return values
 
 
-def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None) -> Dict[str, Any]:
-    """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the clean graph."""
+def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None,
+          rate: float | None = None) -> Dict[str, Any]:
+    """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the
+    clean graph. With ``rate``, the outliers are that share of the set's true loop closures."""
     dataset = load_dataset(name, data)
+    if rate is not None:
+        outliers = max(1, round(rate * len(dataset.loop_closures)))
     settings = BackendSettings(dim=dataset.dim)
     clean = run_stream(dataset_input(dataset, 0, policy, 0, 10).stream, "gauss", settings, {})
     graph, _ = batch_problem(clean.backend.arrivals, dataset.dim, settings.prior_sigma)
@@ -62,7 +70,7 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
     ratio = objective / optimum if optimum > 0 else (1.0 if objective <= 1e-9 else float("inf"))
     false = set(noisy.stream.false_loop_closure_ordinals)
     taken = {k for k, a in run.accepted.items() if a}
-    return {"set": dataset.name, "seed": seed, "poses": len(clean.poses), "optimum_objective": optimum,
+    return {"set": dataset.name, "seed": seed, "outliers": outliers, "rate": rate, "poses": len(clean.poses), "optimum_objective": optimum,
             "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
             "rmse_to_optimum_m": position_rmse(run.poses, clean.poses), "false_accepted": len(taken & false),
             "true_rejected": len(set(run.accepted) - taken - false), "time_s": seconds,
@@ -74,20 +82,29 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--sets", nargs="+", default=list(NO_TRUTH))
     p.add_argument("--mode", default="consensus")
     p.add_argument("--outliers", type=int, default=1000)
+    p.add_argument("--rates", type=float, nargs="+", default=None,
+                   help="outliers as shares of each set's true loop closures (instead of --outliers)")
     p.add_argument("--policy", default="random")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--data", default=None, help="data directory (default: ../shared/datasets)")
     a = p.parse_args(argv)
     results = []
     for name in a.sets:
-        for seed in a.seeds:
-            r = score(name, a.mode, a.outliers, a.policy, seed, a.data)
-            print(f"{r['set']} seed {seed}: objective x{r['objective_ratio']:.3f}, {r['rmse_to_optimum_m']:.3f} m "
-                  f"from the optimum, {r['false_accepted']} false accepted, {r['time_s']:.1f} s", file=sys.stderr)
-            results.append(r)
+        for rate in a.rates or [None]:
+            for seed in a.seeds:
+                r = score(name, a.mode, a.outliers, a.policy, seed, a.data, rate)
+                print(f"{r['set']} {r['outliers']} outliers seed {seed}: objective x{r['objective_ratio']:.3f}, {r['rmse_to_optimum_m']:.3f} m "
+                      f"from the optimum, {r['false_accepted']} false accepted, {r['time_s']:.1f} s", file=sys.stderr)
+                results.append(r)
     within = sum(r["within"] for r in results)
-    print(json.dumps({"mode": a.mode, "outliers": a.outliers, "policy": a.policy, "within": within,
-                      "trials": len(results), "results": results}, indent=1))
+    shares: Dict[str, float] = {}
+    for r in results:
+        cell = f"{r['set']} x{r['rate']}" if r["rate"] is not None else r["set"]
+        runs = [q["within"] for q in results if q["set"] == r["set"] and q["rate"] == r["rate"]]
+        shares[cell] = sum(runs) / len(runs)
+    print(json.dumps({"mode": a.mode, "outliers": a.outliers if a.rates is None else None, "rates": a.rates,
+                      "policy": a.policy, "within": within, "trials": len(results), "share_within": shares,
+                      "results": results}, indent=1))
     return 0
 
 

@@ -181,3 +181,38 @@ def test_short_loops_everywhere_do_not_wait_for_ever():
     out = run_stream(robot_stream(world), "consensus", BackendSettings(dim=3), {})
     assert out.result.loop_closures == 380
     assert out.result.accepted == 380
+
+
+def _lone_world():
+    """synthetic_grid thinned to one loop closure per 40 keyframes: each alone in a long loop, where
+    no group carries it and the map is too loose to vouch for it alone (MIT Killian's kind)."""
+    from dataclasses import replace
+
+    world = synthetic.grid_world(seed=0)
+    kept, last = [], -10**9
+    for e in sorted(world.loop_closures, key=lambda e: max(e.source, e.target)):
+        if max(e.source, e.target) - last >= 40:
+            kept.append(e)
+            last = max(e.source, e.target)
+    return replace(world, edges=world.odometry + kept)
+
+
+@pytest.mark.parametrize("outliers", [0, 30])
+def test_lone_loop_closures_in_long_loops(outliers):
+    """Outlier-free, the lone pool's clique takes nearly all of the 36 (before it: 4, 8.5 m);
+    with 30 random outliers (as many as the true ones) none of them stays in the graph."""
+    from robust_backend.evaluation.run import run_stream
+
+    world = _lone_world()
+    assert len(world.loop_closures) == 36
+    if outliers:
+        world = inject(world, outliers, "random", seed=1)
+    stream = robot_stream(world)
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+    false = set(stream.false_loop_closure_ordinals)
+    taken = {k for k, a in out.accepted.items() if a}
+    assert not taken & false, sorted(taken & false)
+    if not outliers:
+        clean = run_stream(stream, "gauss", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+        assert len(taken) >= 32, len(taken)
+        assert out.result.rmse_m <= 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)

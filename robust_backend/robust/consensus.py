@@ -90,6 +90,9 @@ SCALE_FLOOR = 0.1
 PLAUSIBLE = 10.0
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
+#: The lone pool (loop closures alone in a loose map, :meth:`ConsensusMode._lone`) keeps at most
+#: this many, the newest (its clique search grows as the cube).
+MAX_POOL = 150
 
 
 @dataclass
@@ -135,6 +138,7 @@ class Stats:
     marginals: int = 0  # iSAM2 joint marginals asked for the innovation test
     singles: int = 0  # loop closures taken alone by the innovation test
     audited: int = 0  # provisional groups revoked by the audit after a set went in
+    lone: int = 0  # loop closures taken as a clique of the lone pool
 
 
 class ConsensusMode(RobustMode):
@@ -173,6 +177,8 @@ class ConsensusMode(RobustMode):
         self._single_tested: Set[int] = set()
         self._touched: tuple = (-1, [])  # (version, sorted ordinals touched by accepted loop closures)
         self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
+        self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
+        self._pool_searched: tuple = ()  # the pool a clique was last searched in
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -207,7 +213,8 @@ class ConsensusMode(RobustMode):
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
-        self._expire(final and not (agreed or taken))
+        expired = self._expire(final and not (agreed or taken))
+        self._lone(view, expired)
         return self._selection()
 
     def _refresh_scale(self, view: GraphView) -> None:
@@ -336,22 +343,87 @@ class ConsensusMode(RobustMode):
             self._touched = (self._version, sorted(ends))
         return self._touched[1]
 
-    def _expire(self, everything: bool) -> None:
-        """Groups whose window the stream has passed (all: ``everything``): their pending are rejected."""
+    def _expire(self, everything: bool) -> List[Group]:
+        """Groups whose window the stream has passed (all: ``everything``): their pending are
+        rejected. Returns the groups that closed."""
         newest = self.chain.newest()
         window = self.config["consensus.window"]
-        still = []
+        still, closed = [], []
         waits = self._waits(everything)
         for g in self._open:
             if not everything and (newest <= g.newer[1] + window
                                    or any(self._state.get(i) is State.PENDING and waits(i) for i in g.members)):
                 still.append(g)
                 continue
+            closed.append(g)
             for index in g.members:
                 if self._state.get(index) is State.PENDING:
                     self._reject(index)
                     self.stats.expired += 1
         self._open = still
+        return closed
+
+    # ------------------------------------------------------------------ lone loop closures
+    def _lone(self, view: GraphView, closed: List[Group]) -> List[int]:
+        """Loop closures alone where the map is loose (a long loop one loop closure closes, as each
+        of MIT Killian's 20): no group carries them and the map cannot vouch for one. A closed group
+        of fewer than ``consensus.min_support`` puts its members that pass the innovation test into
+        a pool (members of a larger one had their set test: Ring + 1000 group seed 3 gathered a
+        false group's rest, 84 m); the
+        pool's largest mutually consistent set (PCM's cycle test, as in a group) goes in,
+        provisional, when it is most of the pool and larger than the largest a random graph of
+        the pool's size and pairwise pass rate would hold. Where outliers crowd the pool, odometry
+        too loose to tell lets them agree in cliques of their own (Ring: random outliers of one
+        span agree, the ring's shape being the same everywhere; 95.7 m with the chance test
+        alone), and lone loop closures wait for a map that vouches for them."""
+        for g in closed:
+            rejected = [i for i in g.members if self._state.get(i) is State.REJECTED][-MAX_GROUP:]
+            if not rejected:
+                continue
+            # at the stated noise until the graph shows its own: the pool only gathers, the clique decides
+            passed, loose = self._innovation(rejected, view, None if self._scale_known() else 1.0)
+            if not loose and self._scale_known():  # singles' test, for those the estimate was too far from at first
+                for index in passed:
+                    self._accept(index)
+                self.stats.singles += len(passed)
+            elif len(g.members) < self.config["consensus.min_support"]:  # a larger group had its set test
+                for index in passed:
+                    self._pool[index] = None
+        for index in [i for i in self._pool if self._state.get(i) is not State.REJECTED]:
+            del self._pool[index]
+        pool = list(self._pool)[-MAX_POOL:]
+        if len(pool) < self.config["consensus.loose_support"] or tuple(pool) == self._pool_searched:
+            return []
+        self._pool_searched = tuple(pool)
+        clique = self._consistent(pool)
+        if 2 * len(clique) <= len(pool) or len(clique) < self._chance_clique(pool, set(clique)):
+            return []
+        for index in clique:
+            self._group_of[index].provisional = True
+            self._accept(index)
+            del self._pool[index]
+        self.stats.lone += len(clique)
+        return clique
+
+    def _chance_clique(self, pool: List[int], clique: Set[int]) -> float:
+        """The clique a set that large would hold by chance: 2 log n / log(1/p) + 1 for n members
+        whose pairs (those not both in ``clique``) pass the cycle test at the rate p (the clique
+        number of a random graph), at least ``consensus.loose_support``."""
+        bound = self.single_bound * self._scale
+        tested = passed = 0
+        for a, i in enumerate(pool):
+            for j in pool[a + 1:]:
+                if i in clique and j in clique:
+                    continue
+                tested += 1
+                passed += self._pairs[(i, j) if i < j else (j, i)] <= bound
+        support = self.config["consensus.loose_support"]  # the pool is where the map is loose
+        if passed == 0:
+            return support
+        if passed == tested:
+            return math.inf
+        rate = passed / tested
+        return max(support, 2.0 * math.log(len(pool)) / math.log(1.0 / rate) + 1.0)
 
     # ------------------------------------------------------------------ sets
     def _sets(self, view: GraphView, final: bool) -> List[int]:
@@ -401,12 +473,14 @@ class ConsensusMode(RobustMode):
             return passed
         return self._conflict(members)
 
-    def _innovation(self, members: List[int], view: GraphView) -> Tuple[List[int], bool]:
+    def _innovation(self, members: List[int], view: GraphView,
+                    scale: Optional[float] = None) -> Tuple[List[int], bool]:
         """The members that agree with the estimate within their covariance plus iSAM2's marginal
         covariance of the relative pose of their keyframes (the chi2 a loop closure would add to
         the graph, to first order), and whether that marginal is loose: its translation standard
         deviation, at the graph's variance factor, above ``consensus.loose_steps`` odometry steps
-        (the map cannot tell a false loop closure between places that far apart from a true one)."""
+        (the map cannot tell a false loop closure between places that far apart from a true one).
+        ``scale``: the bound's variance factor instead of the graph's."""
         rep = self._links[members[len(members) // 2]]
         relative = self._relative_covariance(rep, view)
         if relative is None:  # no marginal (a solver fault): the least uncertain path's, an upper bound
@@ -417,7 +491,7 @@ class ConsensusMode(RobustMode):
             link = self._links[index]
             predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
             error = logmap(link.measurement.between(predicted))
-            if float(error @ np.linalg.solve(link.covariance + relative, error)) <= self.single_bound * self._scale:
+            if float(error @ np.linalg.solve(link.covariance + relative, error)) <= self.single_bound * (scale or self._scale):
                 passed.append(index)
         return passed, self._loose(relative)
 
