@@ -17,6 +17,9 @@ them). Each update, for the loop closures whose keyframes are folded:
 4. **conflicts**: a set the map rejects is tried against the least uncertain path through the
    odometry and the accepted groups (:mod:`.map_path`) with provisional or weak groups left out;
    if it then passes with more members than each, they are revoked (``removeFactorIndices``).
+5. **lone**: loop closures alone in a long loop where the map is loose (no group carries them)
+   gather in a pool when their group closes; the pool's consistent set goes in when it is most
+   of the pool and more than chance would make.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise). Until that factor rests on the graph, short loops (within 2
@@ -90,6 +93,10 @@ SCALE_FLOOR = 0.1
 PLAUSIBLE = 10.0
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
+#: Lone loop closures gather only while the graph has fewer accepted loop closures than one per
+#: this many keyframes (where runs of them close the map, one far from its estimate is an outlier,
+#: and each would cost a marginal: Manhattan + 1000 random 944 marginals, 6.3 -> 16.8 s).
+LONE_DENSITY = 20
 #: The lone pool (loop closures alone in a loose map, :meth:`ConsensusMode._lone`) keeps at most
 #: this many, the newest (its clique search grows as the cube).
 MAX_POOL = 150
@@ -369,26 +376,22 @@ class ConsensusMode(RobustMode):
         of MIT Killian's 20): no group carries them and the map cannot vouch for one. A closed group
         of fewer than ``consensus.min_support`` puts its members that pass the innovation test into
         a pool (members of a larger one had their set test: Ring + 1000 group seed 3 gathered a
-        false group's rest, 84 m); the
-        pool's largest mutually consistent set (PCM's cycle test, as in a group) goes in,
-        provisional, when it is most of the pool and larger than the largest a random graph of
-        the pool's size and pairwise pass rate would hold. Where outliers crowd the pool, odometry
+        false group's rest, 84 m); the pool's largest mutually consistent set (PCM's cycle test,
+        as in a group) goes in, provisional, when it is most of the pool and larger than the
+        largest a random graph of the pool's size and pairwise pass rate would hold. Where outliers crowd the pool, odometry
         too loose to tell lets them agree in cliques of their own (Ring: random outliers of one
         span agree, the ring's shape being the same everywhere; 95.7 m with the chance test
-        alone), and lone loop closures wait for a map that vouches for them."""
+        alone), and lone loop closures wait for a map that vouches for them. (Taking one that
+        passes a tight map at once, as singles do, let 4 random outliers into garage.)"""
+        if LONE_DENSITY * len(self._in_graph) > self.chain.newest():
+            closed = []  # a map closed by runs: what is far from its estimate is an outlier
         for g in closed:
-            rejected = [i for i in g.members if self._state.get(i) is State.REJECTED][-MAX_GROUP:]
-            if not rejected:
-                continue
+            rejected = [i for i in g.members if self._state.get(i) is State.REJECTED]
+            if not rejected or len(g.members) >= self.config["consensus.min_support"]:
+                continue  # a larger group had its set test
             # at the stated noise until the graph shows its own: the pool only gathers, the clique decides
-            passed, loose = self._innovation(rejected, view, None if self._scale_known() else 1.0)
-            if not loose and self._scale_known():  # singles' test, for those the estimate was too far from at first
-                for index in passed:
-                    self._accept(index)
-                self.stats.singles += len(passed)
-            elif len(g.members) < self.config["consensus.min_support"]:  # a larger group had its set test
-                for index in passed:
-                    self._pool[index] = None
+            for index in self._innovation(rejected, view, None if self._scale_known() else 1.0)[0]:
+                self._pool[index] = None
         for index in [i for i in self._pool if self._state.get(i) is not State.REJECTED]:
             del self._pool[index]
         pool = list(self._pool)[-MAX_POOL:]
