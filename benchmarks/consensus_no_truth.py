@@ -6,7 +6,8 @@ the Backend (its estimate is the optimum: `convergence.py` checks it against bat
 on the stream with the outliers. The mode's estimate is scored on the outlier-free graph (the
 odometry and the true loop closures, GTSAM's error): ``objective_ratio`` = that error / the
 optimum's, ``within`` when at most 1.05; ``rmse_to_optimum_m`` the position RMSE between the two
-estimates (same anchor, no alignment). Prints one JSON object {"mode", "outliers", "results": [...]}.
+estimates (same anchor, no alignment); on a set with ground truth also ``rmse_ratio`` (RMSE against it
+over the outlier-free one's, as item 4's matrix scores). Prints one JSON object {"mode", "outliers", "results": [...]}.
 
     python benchmarks/consensus_no_truth.py [--sets intel garage csail mit ...] [--mode consensus]
                                             [--outliers 1000 | --rates 0.5 1 2] [--policy random] [--seeds 1]
@@ -58,12 +59,13 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
     if rate is not None:
         outliers = max(1, round(rate * len(dataset.loop_closures)))
     settings = BackendSettings(dim=dataset.dim)
-    clean = run_stream(dataset_input(dataset, 0, policy, 0, 10).stream, "gauss", settings, {})
+    truth = dataset.ground_truth if dataset.ground_truth and dataset.ground_truth_in_graph_frame else None
+    clean = run_stream(dataset_input(dataset, 0, policy, 0, 10).stream, "gauss", settings, {}, ground_truth=truth)
     graph, _ = batch_problem(clean.backend.arrivals, dataset.dim, settings.prior_sigma)
     optimum = float(graph.error(_values(clean.poses)))
     noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, False, seed), outliers, policy, seed, 10)
     began = time.perf_counter()
-    run = run_stream(noisy.stream, mode, settings, {})
+    run = run_stream(noisy.stream, mode, settings, {}, ground_truth=truth)
     seconds = time.perf_counter() - began
     complete = set(run.poses) >= set(clean.poses)
     objective = float(graph.error(_values({k: run.poses[k] for k in clean.poses if k in run.poses}))) if complete else float("inf")
@@ -74,7 +76,9 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
             "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
             "rmse_to_optimum_m": position_rmse(run.poses, clean.poses), "false_accepted": len(taken & false),
             "true_rejected": len(set(run.accepted) - taken - false), "time_s": seconds,
-            "gauss_clean_time_s": clean.result.time_s}
+            "gauss_clean_time_s": clean.result.time_s,
+            # a set with ground truth (Manhattan): the RMSE against it over gauss's outlier-free one
+            "rmse_ratio": run.result.rmse_m / clean.result.rmse_m if truth else None}
 
 
 def main(argv: List[str] | None = None) -> int:
@@ -98,13 +102,16 @@ def main(argv: List[str] | None = None) -> int:
                 results.append(r)
     within = sum(r["within"] for r in results)
     shares: Dict[str, float] = {}
+    shares_rmse: Dict[str, float] = {}  # sets with ground truth: RMSE within 5 % of the outlier-free one's
     for r in results:
         cell = f"{r['set']} x{r['rate']}" if r["rate"] is not None else r["set"]
-        runs = [q["within"] for q in results if q["set"] == r["set"] and q["rate"] == r["rate"]]
-        shares[cell] = sum(runs) / len(runs)
+        runs = [q for q in results if q["set"] == r["set"] and q["rate"] == r["rate"]]
+        shares[cell] = sum(q["within"] for q in runs) / len(runs)
+        if r["rmse_ratio"] is not None:
+            shares_rmse[cell] = sum(q["rmse_ratio"] <= WITHIN for q in runs) / len(runs)
     print(json.dumps({"mode": a.mode, "outliers": a.outliers if a.rates is None else None, "rates": a.rates,
                       "policy": a.policy, "within": within, "trials": len(results), "share_within": shares,
-                      "results": results}, indent=1))
+                      "share_within_rmse": shares_rmse, "results": results}, indent=1))
     return 0
 
 

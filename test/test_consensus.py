@@ -216,3 +216,16 @@ def test_lone_loop_closures_in_long_loops(outliers):
         clean = run_stream(stream, "gauss", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
         assert len(taken) >= 32, len(taken)
         assert out.result.rmse_m <= 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
+
+
+def test_a_short_loop_beside_a_revisit_is_not_of_its_group():
+    """A group is one revisit's run: its members keep their span (newer - older). A local loop
+    closure whose ends are near the run's (Sphere2500 + 1000 local seed 1: 359 -> 365 beside the
+    run 349 -> 399) starts a group of its own instead of joining the run's consistent set."""
+    from robust_backend.robust.consensus import Group
+
+    run = Group(0, [], [349, 349], [399, 399], spans=[50, 50])
+    run.take(350, 400, 1)
+    assert run.near(352, 401, 10)  # the run goes on
+    assert not run.near(359, 365, 10)  # both ends within the window, span 6 against 50
+    assert run.spans == [50, 50]

@@ -86,8 +86,11 @@ MAX_GROUP = 40
 KNOWN_REDUNDANCY = 30
 #: A short loop waits for the noise at most this many windows after its newer keyframe.
 WAIT_WINDOWS = 10
-#: The variance factor's lower bound (a graph of few, exact loop closures shows almost none).
-SCALE_FLOOR = 0.1
+#: The variance factor's lower bound (a graph of few, exact loop closures shows almost none). At 0.1
+#: (until session 17) garage, whose optimum shows 5e-5, took 13 random outliers by agree (22 m from
+#: its optimum); lower, Sphere2500 + 1000 local seed 1 took local outliers in a revisit's set (until
+#: groups kept to one span, Group.near).
+SCALE_FLOOR = 0.01
 #: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
 #: tested alone by the innovation test (a marginal each: outliers metres off are left out first).
 PLAUSIBLE = 10.0
@@ -114,14 +117,19 @@ class Group:
     best: Optional[List[int]] = None  # its largest consistent pending set (None: to be found again)
     accepted: Set[int] = field(default_factory=set)
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
+    spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older
 
     def near(self, older: int, newer: int, window: int) -> bool:
-        """Both ends within ``window`` keyframes of the group's, and the group no longer than
-        GROUP_EXTENT windows at either end (local outliers, each near the last, would otherwise
-        make one group of the whole trajectory, and its far members' cycles are too loose to
-        tell anything)."""
+        """Both ends within ``window`` keyframes of the group's, its span (newer - older) within
+        ``window`` of the group's spans, and the group no longer than GROUP_EXTENT windows at either
+        end (local outliers, each near the last, would otherwise make one group of the whole
+        trajectory, and its far members' cycles are too loose to tell anything). A run of one
+        revisit keeps its span; a short loop beside it (a local outlier) is not of it: Sphere2500 +
+        1000 local seed 1 took two in a revisit's set, and the variance factor jumped to 1."""
         if range_distance(older, *self.older) > window or range_distance(newer, *self.newer) > window:
             return False
+        if range_distance(newer - older, *self.spans) > window:
+            return False  # a short loop beside a revisit is not of its run
         extent = GROUP_EXTENT * max(window, 1)
         return (max(self.older[1], older) - min(self.older[0], older) <= extent
                 and max(self.newer[1], newer) - min(self.newer[0], newer) <= extent)
@@ -130,6 +138,7 @@ class Group:
         self.members.append(index)
         self.older = [min(self.older[0], older), max(self.older[1], older)]
         self.newer = [min(self.newer[0], newer), max(self.newer[1], newer)]
+        self.spans = [min(self.spans[0], newer - older), max(self.spans[1], newer - older)]
         self.best = None
 
 
@@ -290,7 +299,7 @@ class ConsensusMode(RobustMode):
         window = self.config["consensus.window"]
         group = next((g for g in reversed(self._open) if g.near(older, newer, window)), None)
         if group is None:
-            group = Group(len(self._groups), [], [older, older], [newer, newer])
+            group = Group(len(self._groups), [], [older, older], [newer, newer], spans=[newer - older] * 2)
             self._groups.append(group)
             self._open.append(group)
         group.take(older, newer, lc.index)
@@ -381,8 +390,9 @@ class ConsensusMode(RobustMode):
         largest a random graph of the pool's size and pairwise pass rate would hold. Where outliers crowd the pool, odometry
         too loose to tell lets them agree in cliques of their own (Ring: random outliers of one
         span agree, the ring's shape being the same everywhere; 95.7 m with the chance test
-        alone), and lone loop closures wait for a map that vouches for them. (Taking one that
-        passes a tight map at once, as singles do, let 4 random outliers into garage.)"""
+        alone), and lone loop closures wait for a map that vouches for them. One that passes where
+        the map is tight (and its noise known) goes in at once, as in singles (at the variance
+        factor's old floor of 0.1 that let 4 random outliers into garage; at 0.01 none)."""
         if LONE_DENSITY * len(self._in_graph) > self.chain.newest():
             closed = []  # a map closed by runs: what is far from its estimate is an outlier
         for g in closed:
@@ -390,7 +400,13 @@ class ConsensusMode(RobustMode):
             if not rejected or len(g.members) >= self.config["consensus.min_support"]:
                 continue  # a larger group had its set test
             # at the stated noise until the graph shows its own: the pool only gathers, the clique decides
-            for index in self._innovation(rejected, view, None if self._scale_known() else 1.0)[0]:
+            passed, loose = self._innovation(rejected, view, None if self._scale_known() else 1.0)
+            if not loose and self._scale_known():  # singles' test, for one too far from the estimate at first
+                for index in passed:
+                    self._accept(index)
+                self.stats.singles += len(passed)
+                continue
+            for index in passed:
                 self._pool[index] = None
         for index in [i for i in self._pool if self._state.get(i) is not State.REJECTED]:
             del self._pool[index]
