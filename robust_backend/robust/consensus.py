@@ -387,10 +387,11 @@ class ConsensusMode(RobustMode):
         a pool (members of a larger one had their set test: Ring + 1000 group seed 3 gathered a
         false group's rest, 84 m); the pool's largest mutually consistent set (PCM's cycle test,
         as in a group) goes in, provisional, when it is most of the pool and larger than the
-        largest a random graph of the pool's size and pairwise pass rate would hold. Where outliers crowd the pool, odometry
-        too loose to tell lets them agree in cliques of their own (Ring: random outliers of one
-        span agree, the ring's shape being the same everywhere; 95.7 m with the chance test
-        alone), and lone loop closures wait for a map that vouches for them. One that passes where
+        largest a random graph of the pool's size and pairwise pass rate would hold. Where
+        outliers crowd the pool, odometry too loose to tell lets them agree in cliques of their
+        own (Ring: random outliers of one span agree, the ring's shape being the same everywhere;
+        95.7 m with the chance test alone), and lone loop closures wait for a map that vouches
+        for them. One that passes where
         the map is tight (and its noise known) goes in at once, as in singles (at the variance
         factor's old floor of 0.1 that let 4 random outliers into garage; at 0.01 none)."""
         if LONE_DENSITY * len(self._in_graph) > self.chain.newest():
