@@ -19,6 +19,7 @@ the share of seeds within 5 %.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -51,18 +52,26 @@ def _values(poses: Dict[int, Any]) -> gtsam.Values:
     return values
 
 
+@functools.lru_cache(maxsize=1)  # main() goes set by set: every rate and seed of a set shares it
+def _optimum(name: str, data: str | None):
+    """The set, its ground truth in the graph's frame (or None), gauss's outlier-free run, the
+    outlier-free graph and its objective at that run's estimate (the optimum)."""
+    dataset = load_dataset(name, data)
+    settings = BackendSettings(dim=dataset.dim)
+    truth = dataset.ground_truth if dataset.ground_truth and dataset.ground_truth_in_graph_frame else None
+    clean = run_stream(dataset_input(dataset, 0, "random", 0, 10).stream, "gauss", settings, {}, ground_truth=truth)
+    graph, _ = batch_problem(clean.backend.arrivals, dataset.dim, settings.prior_sigma)
+    return dataset, truth, clean, graph, float(graph.error(_values(clean.poses)))
+
+
 def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None,
           rate: float | None = None) -> Dict[str, Any]:
     """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the
     clean graph. With ``rate``, the outliers are that share of the set's true loop closures."""
-    dataset = load_dataset(name, data)
+    dataset, truth, clean, graph, optimum = _optimum(name, data)
     if rate is not None:
         outliers = max(1, round(rate * len(dataset.loop_closures)))
     settings = BackendSettings(dim=dataset.dim)
-    truth = dataset.ground_truth if dataset.ground_truth and dataset.ground_truth_in_graph_frame else None
-    clean = run_stream(dataset_input(dataset, 0, policy, 0, 10).stream, "gauss", settings, {}, ground_truth=truth)
-    graph, _ = batch_problem(clean.backend.arrivals, dataset.dim, settings.prior_sigma)
-    optimum = float(graph.error(_values(clean.poses)))
     noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, False, seed), outliers, policy, seed, 10)
     began = time.perf_counter()
     run = run_stream(noisy.stream, mode, settings, {}, ground_truth=truth)

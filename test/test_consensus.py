@@ -224,7 +224,8 @@ def test_a_short_loop_beside_a_revisit_is_not_of_its_group():
     run 349 -> 399) starts a group of its own instead of joining the run's consistent set."""
     from robust_backend.robust.consensus import Group
 
-    run = Group(0, [], [349, 349], [399, 399], spans=[50, 50])
+    run = Group(0, [], [349, 349], [399, 399])
+    run.take(349, 399, 0)
     run.take(350, 400, 1)
     assert run.near(352, 401, 10)  # the run goes on
     assert not run.near(359, 365, 10)  # both ends within the window, span 6 against 50

@@ -117,7 +117,7 @@ class Group:
     best: Optional[List[int]] = None  # its largest consistent pending set (None: to be found again)
     accepted: Set[int] = field(default_factory=set)
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
-    spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older
+    spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older (set by take)
 
     def near(self, older: int, newer: int, window: int) -> bool:
         """Both ends within ``window`` keyframes of the group's, its span (newer - older) within
@@ -138,7 +138,8 @@ class Group:
         self.members.append(index)
         self.older = [min(self.older[0], older), max(self.older[1], older)]
         self.newer = [min(self.newer[0], newer), max(self.newer[1], newer)]
-        self.spans = [min(self.spans[0], newer - older), max(self.spans[1], newer - older)]
+        span = newer - older
+        self.spans = [min(self.spans[0], span), max(self.spans[1], span)] if self.spans else [span, span]
         self.best = None
 
 
@@ -299,7 +300,7 @@ class ConsensusMode(RobustMode):
         window = self.config["consensus.window"]
         group = next((g for g in reversed(self._open) if g.near(older, newer, window)), None)
         if group is None:
-            group = Group(len(self._groups), [], [older, older], [newer, newer], spans=[newer - older] * 2)
+            group = Group(len(self._groups), [], [older, older], [newer, newer])
             self._groups.append(group)
             self._open.append(group)
         group.take(older, newer, lc.index)
