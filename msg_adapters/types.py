@@ -67,3 +67,17 @@ def default_rosbags_types() -> MessageTypes:
     if _DEFAULT is None:
         _DEFAULT = rosbags_types()
     return _DEFAULT
+
+
+def decode_cdr(raw: bytes, name: str) -> Any:
+    """A serialized (CDR) message as rosbags' dataclass; AdapterError("bad_message") when the bytes
+    are not one. The node takes its edge topics raw and decodes them here: rclpy's own conversion
+    builds a Python object per nested field (~140 us an Odometry, ~200-500 us a take, against 14 us
+    raw + ~33 us here), and its receive threads hold the GIL the worker needs (Bovisa-04 backlog)."""
+    from . import AdapterError
+
+    try:
+        return default_rosbags_types().typestore.deserialize_cdr(bytes(raw), name)
+    except Exception as err:  # struct / index / unicode errors of a malformed buffer
+        raise AdapterError("bad_message", f"not a {name}: {type(err).__name__}: {err}") from None
+

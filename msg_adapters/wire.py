@@ -21,6 +21,7 @@ matrices come back within a few ulps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from typing import Dict, Mapping, Sequence, Tuple
@@ -162,11 +163,21 @@ def information_to_covariance(information: np.ndarray, dim: int) -> np.ndarray:
 
 
 def covariance_to_information(covariance: Sequence[float], dim: int) -> np.ndarray:
-    """Core information of a ROS covariance; 2D reads only the (x, y, rot z) block."""
+    """Core information of a ROS covariance; 2D reads only the (x, y, rot z) block. Each distinct
+    covariance is converted once (:func:`_information_of`); the caller gets its own copy."""
     cov = np.asarray(covariance, dtype=float)
     if cov.size != 36:
         raise WireError("wrong_dimension", f"covariance has {cov.size} entries, expected 36")
-    cov = cov.reshape(6, 6)
+    return _information_of(np.ascontiguousarray(cov).tobytes(), dim).copy()
+
+
+@functools.lru_cache(maxsize=1024)
+def _information_of(covariance: bytes, dim: int) -> np.ndarray:
+    """The checked inversion, cached by the covariance's bytes: a front-end sends the same few
+    covariances (Bovisa-04: 198 distinct in 11589 edges), and at ~250 us each the conversion of a
+    burst held the worker back (the node's receive threads share the GIL with it). Failures raise
+    and are not cached."""
+    cov = np.frombuffer(covariance, dtype=float).reshape(6, 6)
     if dim == 2:
         block = cov[np.ix_(PLANAR_SLOTS, PLANAR_SLOTS)]
     elif dim == 3:

@@ -14,6 +14,8 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from rclpy.serialization import serialize_message  # noqa: E402
+
 from msg_adapters.edges import edge_to_odometry  # noqa: E402
 from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.core.edges import Edge, EdgeKind  # noqa: E402
@@ -22,11 +24,12 @@ from robust_backend.live.keyframer import Keyframer  # noqa: E402
 
 
 class FakeReader:
-    """What _receive_burst uses of an rclpy Subscription: handle (a context manager) with take_message."""
+    """What _receive_burst uses of a raw rclpy Subscription: handle (a context manager) with
+    take_message, giving each message serialized (CDR), as rclpy does for raw=True."""
 
     def __init__(self, messages: List) -> None:
         self.messages = list(messages)
-        self.msg_type, self.raw, self.handle = object, False, self
+        self.msg_type, self.raw, self.handle = object, True, self
 
     def __enter__(self):
         return self
@@ -35,7 +38,11 @@ class FakeReader:
         return False
 
     def take_message(self, msg_type, raw):
-        return (self.messages.pop(0), None) if self.messages else None
+        return (_raw(self.messages.pop(0)), None) if self.messages else None
+
+
+def _raw(msg) -> bytes:
+    return msg if isinstance(msg, bytes) else serialize_message(msg)
 
 
 def _msg(source: int, target: int, stamp: float, kind: EdgeKind):
@@ -65,7 +72,7 @@ def test_a_burst_drains_both_readers_merged_by_stamp_odometry_first():
              _msg(0, 4, 0.4, EdgeKind.LOOP_CLOSURE)]
     fake = _fake_node(odometry, loops)
     first = _msg(0, 1, 0.1, EdgeKind.ODOMETRY)  # the one the executor took
-    N.BackendNode._receive_burst(fake, first, EdgeKind.ODOMETRY)
+    N.BackendNode._receive_burst(fake, _raw(first), EdgeKind.ODOMETRY)
     items = fake.inbox.take(0.0)
     odometry_arrivals = [t for t, e in items if e.kind is EdgeKind.ODOMETRY]
     assert odometry_arrivals == sorted(set(odometry_arrivals))  # each its own arrival (LiveGraph compares them)
@@ -78,11 +85,12 @@ def test_each_topic_keeps_its_order_and_a_bad_message_is_refused():
     odometry = [_msg(1, 2, 0.5, EdgeKind.ODOMETRY), _msg(2, 3, 0.3, EdgeKind.ODOMETRY)]  # stamps out of order
     bad = _msg(0, 3, 0.4, EdgeKind.LOOP_CLOSURE)
     bad.header.frame_id = "not an id"
-    loops = [bad, _msg(0, 3, 0.3, EdgeKind.LOOP_CLOSURE)]
+    truncated = _raw(_msg(0, 2, 0.2, EdgeKind.LOOP_CLOSURE))[:40]  # not an Odometry's bytes
+    loops = [bad, truncated, _msg(0, 3, 0.3, EdgeKind.LOOP_CLOSURE)]
     fake = _fake_node(odometry, loops)
-    N.BackendNode._receive_burst(fake, _msg(0, 1, 0.1, EdgeKind.ODOMETRY), EdgeKind.ODOMETRY)
+    N.BackendNode._receive_burst(fake, _raw(_msg(0, 1, 0.1, EdgeKind.ODOMETRY)), EdgeKind.ODOMETRY)
     assert _queued(fake) == [(False, 0, 1), (True, 0, 3), (False, 1, 2), (False, 2, 3)]
-    assert sum(fake.counters.values()) == 1
+    assert fake.counters == Counter({"bad_frame_id": 1, "bad_message": 1})
 
 
 def test_a_burst_takes_at_most_drain_batch_from_each_reader(monkeypatch):
@@ -90,7 +98,7 @@ def test_a_burst_takes_at_most_drain_batch_from_each_reader(monkeypatch):
     odometry = [_msg(k, k + 1, float(k + 1), EdgeKind.ODOMETRY) for k in range(1, 10)]
     loops = [_msg(0, k, float(k), EdgeKind.LOOP_CLOSURE) for k in range(2, 8)]
     fake = _fake_node(odometry, loops)
-    N.BackendNode._receive_burst(fake, _msg(0, 1, 1.0, EdgeKind.LOOP_CLOSURE), EdgeKind.LOOP_CLOSURE)
+    N.BackendNode._receive_burst(fake, _raw(_msg(0, 1, 1.0, EdgeKind.LOOP_CLOSURE)), EdgeKind.LOOP_CLOSURE)
     queued = _queued(fake)
     assert sum(1 for lc, *_ in queued if not lc) == 3 and sum(1 for lc, *_ in queued if lc) == 4
     assert len(fake._edge_subscriptions[EdgeKind.ODOMETRY].messages) == 6
@@ -106,5 +114,5 @@ def test_edges_are_queued_while_the_burst_is_still_taken():
     seen = []
     take = reader.take_message
     reader.take_message = lambda t, r: (seen.append(len(fake.inbox)), take(t, r))[1]
-    N.BackendNode._receive_burst(fake, _msg(0, 1, 1.0, EdgeKind.ODOMETRY), EdgeKind.ODOMETRY)
+    N.BackendNode._receive_burst(fake, _raw(_msg(0, 1, 1.0, EdgeKind.ODOMETRY)), EdgeKind.ODOMETRY)
     assert len(fake.inbox) == 50 + len(loops) and seen[-1] >= 40  # queued as they were taken

@@ -45,7 +45,7 @@ from msg_adapters.edges import odometry_to_edge
 from msg_adapters.odom import (is_stamp_name, keyframe_message, odometry_to_named_loop, odometry_to_sample,
                                pose_message, transform_message)
 from msg_adapters.outputs import Status, decision_message, diagnostics_message, marker_array, path_message
-from msg_adapters.types import rclpy_types
+from msg_adapters.types import decode_cdr, rclpy_types
 
 from ..core import child
 from ..core.edges import Edge, EdgeKind
@@ -65,6 +65,7 @@ STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
 BACKLOG_COST_RATIO = 40.0  # the same while a backlog folds (another complete group already waits)
 DRAIN_BATCH = 1000  # edges a subscription callback takes from each edge reader at most
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"  # the edge topics' type (taken raw, decode_cdr)
 DECISIONS_DEPTH = 10000  # keep-last depth of the decision topics when the inputs keep all (qos_depth 0)
 SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
 WORKER_GRACE = 1.0  # s after SIGINT / SIGTERM for the worker to come back before main() leaves it behind
@@ -208,8 +209,9 @@ class BackendNode(Node):
         services = MutuallyExclusiveCallbackGroup()
         self._edge_subscriptions: Dict[EdgeKind, Any] = {}
         for topic, kind in (("odometry_edges", EdgeKind.ODOMETRY), ("loop_closures", EdgeKind.LOOP_CLOSURE)):
-            self._edge_subscriptions[kind] = self.create_subscription(
-                Odometry, topic, lambda m, kind=kind: self._receive_burst(m, kind), edges_qos, callback_group=intake)
+            self._edge_subscriptions[kind] = self.create_subscription(  # raw: decoded in _convert (decode_cdr)
+                Odometry, topic, lambda m, kind=kind: self._receive_burst(m, kind), edges_qos, callback_group=intake,
+                raw=True)
         self.path_pub = self.create_publisher(Path, "path", latched)
         self.accepted_pub = self.create_publisher(Odometry, "loop_closures/accepted", decisions_qos)
         self.rejected_pub = self.create_publisher(Odometry, "loop_closures/rejected", decisions_qos)
@@ -267,7 +269,7 @@ class BackendNode(Node):
         self.inbox.wake()
 
     # ----------------------------------------------------------- intake
-    def _receive_burst(self, msg: Odometry, kind: EdgeKind) -> None:
+    def _receive_burst(self, msg: bytes, kind: EdgeKind) -> None:
         """Subscription callback of either edge topic: this message, then what is already waiting in
         *both* readers (up to DRAIN_BATCH each, taken directly: the executor's round trip per
         message, a wait set each, is most of the cost of a backlog), queued merged by (stamp,
@@ -300,11 +302,18 @@ class BackendNode(Node):
             if item is not None:
                 yield item
 
-    def _convert(self, msg: Odometry, kind: EdgeKind) -> Optional[Tuple[float, Edge]]:
-        """(arrival, edge) of a message; None for a bad one: one warning and a counter (never raises).
-        Each edge has its own arrival time: LiveGraph tells a dead end from a stalled chain by
-        comparing odometry arrivals, so a burst must not share one. A loop closure naming a time
-        (``@SEC.NANOSEC``) goes to the StampResolver instead; what it resolves is queued directly."""
+    def _convert(self, raw: bytes, kind: EdgeKind) -> Optional[Tuple[float, Edge]]:
+        """(arrival, edge) of a serialized message; None for a bad one: one warning and a counter
+        (never raises). Each edge has its own arrival time: LiveGraph tells a dead end from a
+        stalled chain by comparing odometry arrivals, so a burst must not share one. A loop closure
+        naming a time (``@SEC.NANOSEC``) goes to the StampResolver instead; what it resolves is
+        queued directly."""
+        try:
+            msg = decode_cdr(raw, ODOMETRY_TYPE)
+        except AdapterError as err:
+            self._count(err.reason)
+            self.get_logger().warning(f"refused {kind.value} message: {err} [{err.reason}]")
+            return None
         if kind is EdgeKind.LOOP_CLOSURE and (is_stamp_name(msg.header.frame_id) or is_stamp_name(msg.child_frame_id)):
             self._offer_named(msg)
             return None
