@@ -69,15 +69,27 @@ def default_rosbags_types() -> MessageTypes:
     return _DEFAULT
 
 
-def decode_cdr(raw: bytes, name: str) -> Any:
-    """A serialized (CDR) message as rosbags' dataclass; AdapterError("bad_message") when the bytes
-    are not one. The node takes its edge topics raw and decodes them here: rclpy's own conversion
-    builds a Python object per nested field (~140 us an Odometry, ~200-500 us a take, against 14 us
-    raw + ~33 us here), and its receive threads hold the GIL the worker needs (Bovisa-04 backlog)."""
+def cdr_decoder(name: str, fallback: Optional[Callable[[bytes], Any]] = None) -> Callable[[bytes], Any]:
+    """A function from a serialized (CDR) message of type ``name`` to a message whose fields read as
+    rclpy's do; it raises AdapterError("bad_message") when the bytes are not one. rosbags' typestore
+    decodes (~33 us an Odometry), else ``fallback`` (the node passes rclpy's deserialize_message,
+    ~137 us, for a Jazzy install without rosbags). The node takes its edge topics raw and decodes
+    them so: rclpy's own take builds a Python object per nested field (~200-500 us a message, GIL
+    held, against 14 us raw), and its receive threads share the GIL with the worker."""
     from . import AdapterError
 
     try:
-        return default_rosbags_types().typestore.deserialize_cdr(bytes(raw), name)
-    except Exception as err:  # struct / index / unicode errors of a malformed buffer
-        raise AdapterError("bad_message", f"not a {name}: {type(err).__name__}: {err}") from None
+        typestore = default_rosbags_types().typestore
+        decode: Callable[[bytes], Any] = lambda raw: typestore.deserialize_cdr(bytes(raw), name)
+    except ImportError:
+        if fallback is None:
+            raise
+        decode = fallback
+
+    def checked(raw: bytes) -> Any:
+        try:
+            return decode(raw)
+        except Exception as err:  # struct / index / unicode errors of a malformed buffer
+            raise AdapterError("bad_message", f"not a {name}: {type(err).__name__}: {err}") from None
+    return checked
 

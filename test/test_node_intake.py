@@ -14,10 +14,13 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from rclpy.serialization import serialize_message  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
 from msg_adapters.edges import edge_to_odometry  # noqa: E402
-from msg_adapters.types import rclpy_types  # noqa: E402
+from msg_adapters import AdapterError  # noqa: E402
+from msg_adapters import types as message_types  # noqa: E402
+from msg_adapters.types import cdr_decoder, rclpy_types  # noqa: E402
 from robust_backend.core.edges import Edge, EdgeKind  # noqa: E402
 from robust_backend.live import node as N  # noqa: E402
 from robust_backend.live.keyframer import Keyframer  # noqa: E402
@@ -56,6 +59,7 @@ def _fake_node(odometry: List, loops: List):
                                                       EdgeKind.LOOP_CLOSURE: FakeReader(loops)})
     fake.get_logger = lambda: logging.getLogger("test_node_intake")
     fake._count = lambda reason: fake.counters.update([reason])
+    fake._decode_odometry = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
     fake._convert = types.MethodType(N.BackendNode._convert, fake)
     fake._one_odometry_input = types.MethodType(N.BackendNode._one_odometry_input, fake)
     fake._waiting = types.MethodType(N.BackendNode._waiting, fake)
@@ -116,3 +120,24 @@ def test_edges_are_queued_while_the_burst_is_still_taken():
     reader.take_message = lambda t, r: (seen.append(len(fake.inbox)), take(t, r))[1]
     N.BackendNode._receive_burst(fake, _raw(_msg(0, 1, 1.0, EdgeKind.ODOMETRY)), EdgeKind.ODOMETRY)
     assert len(fake.inbox) == 50 + len(loops) and seen[-1] >= 40  # queued as they were taken
+
+
+@pytest.mark.parametrize("rosbags", [True, False])
+def test_raw_edges_decode_alike_with_or_without_rosbags(rosbags, monkeypatch):
+    """The edge readers are raw: rosbags decodes them, or rclpy's deserialize_message on a Jazzy
+    install without rosbags; both read the same fields, and bytes that are no Odometry are a
+    bad_message, not an exception out of the callback."""
+    if not rosbags:
+        def missing():
+            raise ImportError("No module named 'rosbags'")
+        monkeypatch.setattr(message_types, "default_rosbags_types", missing)
+    decode = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
+    msg = _msg(3, 7, 12.25, EdgeKind.LOOP_CLOSURE)
+    back = decode(serialize_message(msg))
+    assert (back.header.frame_id, back.child_frame_id) == ("3", "7")
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (12, 250000000)
+    assert np.array_equal(np.asarray(back.pose.covariance), np.asarray(msg.pose.covariance))
+    assert back.pose.pose.orientation.w == msg.pose.pose.orientation.w
+    with pytest.raises(AdapterError, match="not a nav_msgs/msg/Odometry") as err:
+        decode(serialize_message(msg)[:40])
+    assert err.value.reason == "bad_message"

@@ -32,6 +32,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -45,7 +46,7 @@ from msg_adapters.edges import odometry_to_edge
 from msg_adapters.odom import (is_stamp_name, keyframe_message, odometry_to_named_loop, odometry_to_sample,
                                pose_message, transform_message)
 from msg_adapters.outputs import Status, decision_message, diagnostics_message, marker_array, path_message
-from msg_adapters.types import decode_cdr, rclpy_types
+from msg_adapters.types import cdr_decoder, rclpy_types
 
 from ..core import child
 from ..core.edges import Edge, EdgeKind
@@ -65,7 +66,6 @@ STATUS_PERIOD = 0.1  # s; how stale the diagnostics snapshot may get while edges
 PUBLISH_COST_RATIO = 10.0  # the outputs wait at least this many times what they took to build
 BACKLOG_COST_RATIO = 40.0  # the same while a backlog folds (another complete group already waits)
 DRAIN_BATCH = 1000  # edges a subscription callback takes from each edge reader at most
-ODOMETRY_TYPE = "nav_msgs/msg/Odometry"  # the edge topics' type (taken raw, decode_cdr)
 DECISIONS_DEPTH = 10000  # keep-last depth of the decision topics when the inputs keep all (qos_depth 0)
 SPIN_TIMEOUT = 0.1  # s; the main thread's longest wait in the executor, i.e. how late it sees a signal
 WORKER_GRACE = 1.0  # s after SIGINT / SIGTERM for the worker to come back before main() leaves it behind
@@ -208,8 +208,9 @@ class BackendNode(Node):
         intake = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
         self._edge_subscriptions: Dict[EdgeKind, Any] = {}
+        self._decode_odometry = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
         for topic, kind in (("odometry_edges", EdgeKind.ODOMETRY), ("loop_closures", EdgeKind.LOOP_CLOSURE)):
-            self._edge_subscriptions[kind] = self.create_subscription(  # raw: decoded in _convert (decode_cdr)
+            self._edge_subscriptions[kind] = self.create_subscription(  # raw: decoded in _convert (cdr_decoder)
                 Odometry, topic, lambda m, kind=kind: self._receive_burst(m, kind), edges_qos, callback_group=intake,
                 raw=True)
         self.path_pub = self.create_publisher(Path, "path", latched)
@@ -309,7 +310,7 @@ class BackendNode(Node):
         naming a time (``@SEC.NANOSEC``) goes to the StampResolver instead; what it resolves is
         queued directly."""
         try:
-            msg = decode_cdr(raw, ODOMETRY_TYPE)
+            msg = self._decode_odometry(raw)
         except AdapterError as err:
             self._count(err.reason)
             self.get_logger().warning(f"refused {kind.value} message: {err} [{err.reason}]")
