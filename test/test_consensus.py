@@ -230,3 +230,73 @@ def test_a_short_loop_beside_a_revisit_is_not_of_its_group():
     assert run.near(352, 401, 10)  # the run goes on
     assert not run.near(359, 365, 10)  # both ends within the window, span 6 against 50
     assert run.spans == [50, 50]
+
+
+def _mode_on_a_chain():
+    """consensus on a straight chain of 80 keyframes (1 m steps, 0.5 m / 0.01 rad each)."""
+    from robust_backend.core.edges import Edge, EdgeKind
+
+    mode = make_mode("consensus", 2, {})
+    info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
+    for k in range(79):
+        mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    return mode
+
+
+def _member(mode, index: int, a: int, b: int, offset: float, group) -> None:
+    """A pending loop closure a -> b of ``group``, ``offset`` m off the chain sideways."""
+    mode._links[index] = Link(a, b, gtsam.Pose2(b - a, offset, 0.0), np.diag([0.01 ** 2] * 3))
+    mode._state[index] = State.PENDING
+    mode._pending[index] = None
+    group.take(a, b, index)
+    mode._group_of[index] = group
+
+
+def _conflict_over(accepted_offset: float, newcomer_offset: float):
+    """One accepted loop closure 10 -> 60 and three newcomers 11 -> 61 .. 13 -> 63 of one group:
+    what a conflict of the newcomers does, and whether the accepted one stays."""
+    from robust_backend.robust.consensus import Group
+
+    mode = _mode_on_a_chain()
+    accepted, newcomers = Group(0, [], [10, 10], [60, 60]), Group(1, [], [11, 11], [61, 61])
+    mode._groups += [accepted, newcomers]
+    _member(mode, 0, 10, 60, accepted_offset, accepted)
+    mode._accept(0)
+    for i in (1, 2, 3):
+        _member(mode, i, 10 + i, 60 + i, newcomer_offset, newcomers)
+    return mode._conflict([1, 2, 3]), mode._state[0]
+
+
+def test_a_conflict_does_not_revoke_what_the_rest_of_the_map_vouches_for():
+    """Three false loop closures 3 m off (between neighbouring places) fail against the map with
+    the accepted one and pass against the odometry alone; the odometry vouches for the accepted
+    one too, so it stays (Sphere2500 + 1000 group seed 3: a true one revoked, 3.295 m). An
+    accepted one 20 m off, which the odometry refutes, is revoked by three true ones."""
+    taken, state = _conflict_over(accepted_offset=0.0, newcomer_offset=3.0)
+    assert taken == [] and state is State.ACCEPTED
+    taken, state = _conflict_over(accepted_offset=20.0, newcomer_offset=0.0)
+    assert taken == [1, 2, 3] and state is State.REJECTED
+
+
+def test_a_groups_set_is_searched_again_when_its_members_stop_waiting(monkeypatch):
+    """A group's consistent set is found among its pending members that do not wait for the noise;
+    when more stop waiting (the variance factor became known) it is searched again, though no
+    member came. Before, the set found while most waited was kept: Sphere400 + 1000 random (every
+    loop short) lost 55 true loop closures that way (x94 of its optimum; 0 lost after)."""
+    from robust_backend.robust.consensus import Group
+
+    mode = _mode_on_a_chain()
+    group = Group(0, [], [10, 10], [40, 40])
+    mode._groups.append(group)
+    mode._open.append(group)
+    for i in range(5):
+        _member(mode, i, 10 + i, 40 + i, 0.0, group)
+    _member(mode, 5, 15, 45, 20.0, group)  # 20 m off: consistent with none
+    tested = []
+    monkeypatch.setattr(mode, "_map_test", lambda members, view: tested.append(list(members)) or [])
+    monkeypatch.setattr(mode, "_waits", lambda final: lambda index: index in (2, 3, 4))
+    mode._sets(None, final=False)
+    assert tested == []  # 0, 1 and the false one: a set of two, below min_support
+    monkeypatch.setattr(mode, "_waits", lambda final: lambda index: False)
+    mode._sets(None, final=False)
+    assert tested == [[0, 1, 2, 3, 4]]

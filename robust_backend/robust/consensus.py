@@ -118,6 +118,7 @@ class Group:
     accepted: Set[int] = field(default_factory=set)
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
     spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older (set by take)
+    searched: List[int] = field(default_factory=list)  # the pending members ``best`` was found among
 
     def near(self, older: int, newer: int, window: int) -> bool:
         """Both ends within ``window`` keyframes of the group's, its span (newer - older) within
@@ -456,8 +457,8 @@ class ConsensusMode(RobustMode):
             pending = [i for i in g.members if self._state.get(i) is State.PENDING and not waits(i)][-MAX_GROUP:]
             if len(pending) < max(support, 2 * g.tried):
                 continue
-            if g.best is None or any(self._state.get(i) is not State.PENDING for i in g.best):
-                g.best = self._consistent(pending)
+            if g.best is None or g.searched != pending:
+                g.best, g.searched = self._consistent(pending), pending
             if len(g.best) < max(support, 2 * g.tried):
                 continue
             g.tried = len(g.best)
@@ -584,7 +585,8 @@ class ConsensusMode(RobustMode):
             # revoking takes more than accepting: against a loose path, twice the loose support
             need = 2 * self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
             if excluded and len(passed) >= need:
-                if any(len(self._groups[gid].accepted) >= len(passed) for gid in excluded):
+                if any(len(self._groups[gid].accepted) >= len(passed) or self._vouched(self._groups[gid], excluded)
+                       for gid in excluded):
                     return []
                 for gid in excluded:
                     self._revoke(self._groups[gid])
@@ -596,6 +598,22 @@ class ConsensusMode(RobustMode):
                 return []
             excluded.append(min(rest, key=lambda gid: len(self._groups[gid].accepted)))
         return []
+
+    def _vouched(self, group: Group, excluded: List[int]) -> bool:
+        """Whether the map without the conflict's left-out groups vouches for ``group``: most of
+        its accepted loop closures pass against a tight path between its ends. Then the map cannot
+        tell it from the set that would revoke it, and it stays (Sphere2500 + 1000 group seed 3: a
+        true loop closure the estimate agreed with was revoked by three members of a false group,
+        perfect identities between neighbouring rings, that passed against the loose-ish path
+        around it; 3.295 m)."""
+        members = sorted(group.accepted)
+        rep = self._links[members[len(members) // 2]]
+        pose, covariance, _ = self.paths.relative(rep.source, rep.target, set(excluded))
+        if self._loose(covariance):
+            return False
+        passed = sum(self._against(self._links[i], rep, pose, covariance) <= self.single_bound * self._scale
+                     for i in members)
+        return 2 * passed > len(members)
 
     def _audit(self) -> None:
         """After the accepted set changed: each provisional group, weakest first, against the map without it;
