@@ -16,7 +16,8 @@ them). Each update, for the loop closures whose keyframes are folded:
    loose it needs ``consensus.loose_support`` members and is provisional.
 4. **conflicts**: a set the map rejects is tried against the least uncertain path through the
    odometry and the accepted groups (:mod:`.map_path`) with provisional or weak groups left out;
-   if it then passes with more members than each, they are revoked (``removeFactorIndices``).
+   if it then passes with more members than each, they are revoked (``removeFactorIndices``),
+   unless the rest of the map vouches for one of them (a tight path without it agrees).
 5. **lone**: loop closures alone in a long loop where the map is loose (no group carries them)
    gather in a pool when their group closes; the pool's consistent set goes in when it is most
    of the pool and more than chance would make.
