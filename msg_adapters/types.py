@@ -92,4 +92,3 @@ def cdr_decoder(name: str, fallback: Optional[Callable[[bytes], Any]] = None) ->
         except Exception as err:  # struct / index / unicode errors of a malformed buffer
             raise AdapterError("bad_message", f"not a {name}: {type(err).__name__}: {err}") from None
     return checked
-
