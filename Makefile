@@ -15,8 +15,10 @@ $(STAMP): requirements.txt setup.py
 
 venv: $(STAMP)
 
+# Two workers (pytest-xdist; each live test takes its own locked ROS domain): 2 cores, about half the time.
+TEST_WORKERS ?= 2
 test: venv
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal test
 
 demo: venv
 	$(PY) -m robust_backend.tools.demo --output demo_output

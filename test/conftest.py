@@ -15,3 +15,13 @@ def backend_node() -> str:
     if exe is None:
         pytest.skip("backend_node not installed (pip install -e . --no-deps)")
     return exe
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "long: takes half a minute or more; collected first (see below)")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Long tests first: `make test` runs on two workers (pytest-xdist, work stealing), and a long
+    test started last would run alone while the other worker idles."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import subprocess
 import sys
 import threading
@@ -33,6 +32,7 @@ from robust_backend.datasets.stream import robot_stream
 from robust_backend.core.edges import Edge, EdgeKind
 from robust_backend.evaluation.sources import load_dataset, with_outliers
 from robust_backend.tools import dataset_to_bag, evaluate
+from robust_backend.tools import live_run as H
 
 ROOT = Path(__file__).resolve().parents[1]
 RB = rosbags_types()
@@ -292,14 +292,20 @@ def test_evaluate_bag_equals_evaluate_dataset(ring_bag, tmp_path):
     assert b["rmse_m"] == a["rmse_m"]  # bit for bit: both feed iSAM2 the decoded edges
 
 
+@pytest.mark.long
 def test_evaluate_manhattan_bag_equals_evaluate_dataset(tmp_path):
-    """Issue 3: the manhattan + 100 random outliers (seed 1) bag scores exactly as the dataset does."""
+    """Issue 3: the manhattan + 100 random outliers (seed 1) bag scores exactly as the dataset does.
+    In `consensus` (8 s a run; `gauss`, destroyed by the outliers, took 30 s for the same check)."""
     _manhattan_or_skip()
     bag = make_bag(tmp_path, "manhattan", "--outliers", "100", "--policy", "random", "--seed", "1", name="m100")
-    a = _evaluate(tmp_path, "--dataset", "manhattan", "--outliers", "100", "--policy", "random", "--seed", "1")
-    b = _evaluate(tmp_path, "--bag", str(bag))
-    assert (a["poses"], a["loop_closures"], a["accepted"]) == (b["poses"], b["loop_closures"], b["accepted"]) == (3500, 2199, 2199)
-    assert a["rmse_m"] > 10.0  # gauss is destroyed by the outliers
+    a = _evaluate(tmp_path, "--dataset", "manhattan", "--outliers", "100", "--policy", "random", "--seed", "1",
+                  "--mode", "consensus")
+    b = _evaluate(tmp_path, "--bag", str(bag), "--mode", "consensus")
+    for key in ("poses", "loop_closures", "accepted", "rejected", "precision", "recall", "false_accepted",
+                "true_rejected", "updates"):
+        assert a[key] == b[key], key
+    assert (b["poses"], b["loop_closures"], b["false_accepted"]) == (3500, 2199, 0)
+    assert b["rmse_m"] < 1.25  # the outlier-free optimum is 1.18 m
     assert abs(b["rmse_m"] - a["rmse_m"]) <= 1e-9
 
 
@@ -310,7 +316,7 @@ def test_evaluate_bag_rejects_outlier_options(ring_bag):
 
 # ------------------------------------------------------------------ play_bag
 def _domain() -> int:
-    return 100 + (os.getpid() + random.SystemRandom().randrange(1000)) % 101
+    return H.private_domain()  # locked: a parallel test (pytest -n 2) never shares it
 
 
 def _env(domain: int) -> Dict[str, str]:

@@ -74,8 +74,17 @@ def _offline(stream, mode: str):
     return run_stream(stream, mode, BackendSettings())
 
 
-@pytest.mark.parametrize("mode", sorted(MODES))
-@pytest.mark.parametrize("world_name", list(WORLDS))
+#: Manhattan + 100 checks the live path at scale in the modes whose mechanisms differ there: consensus and
+#: rrr (decisions revised and revoked, finish rounds) and mm and dcs (robust factors). gauss and sc add their
+#: factors through the same path as dcs (sc with a switch variable each) and are checked on the two smaller
+#: worlds; at Manhattan's scale they took 74 s and 67 s of the suite (session 19).
+AT_SCALE = ("consensus", "dcs", "mm", "rrr")
+CASES = [pytest.param(world, mode, id=f"{world}-{mode}",
+                      marks=[pytest.mark.long] if world.startswith("manhattan") else [])
+         for world in WORLDS for mode in sorted(MODES) if not world.startswith("manhattan") or mode in AT_SCALE]
+
+
+@pytest.mark.parametrize(("world_name", "mode"), CASES)
 def test_live_matches_offline(bags, world_name, mode, tmp_path):
     bag, source = _bag(bags, world_name)
     stream = source.stream  # the edges exactly as the node decodes them
