@@ -20,9 +20,9 @@ import sys
 import time
 from typing import Any, Dict, List
 
-from robust_backend.core.edges import EdgeKind
-from robust_backend.core.graph import Backend, BackendSettings
+from robust_backend.core.graph import BackendSettings
 from robust_backend.evaluation.metrics import position_rmse
+from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers
 from robust_backend.evaluation.sweep import GROUP_SIZE
 from robust_backend.robust import make_mode
@@ -52,22 +52,10 @@ def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, An
             history[index].append((state.name.lower(), mode.chain.newest(), _step_of(inspect.stack()[1:8])))
         original_set(index, state)
     mode._set = recorded_set
-    backend = Backend(mode, BackendSettings(dim=trial.dim))
     started = time.perf_counter()
-    ordinal_of: Dict[int, int] = {}
-    ordinal = 0
-    for edge in trial.stream.edges:
-        try:
-            index = backend.submit(edge)
-        except Exception:  # counted by the backend, as in run_stream
-            index = None
-        if edge.kind is EdgeKind.LOOP_CLOSURE:
-            if index is not None:
-                ordinal_of[index] = ordinal
-            ordinal += 1
-        while backend.step() is not None:
-            pass
-    backend.flush()
+    run = run_stream(trial.stream, mode, BackendSettings(dim=trial.dim))
+    backend = run.backend
+    ordinal_of = {index: ordinal for ordinal, index in run.index_of.items()}
     false = set(trial.stream.false_loop_closure_ordinals)
     accepted = {i for i, s in mode._state.items() if s is State.ACCEPTED}
 

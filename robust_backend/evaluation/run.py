@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 
 from ..core.edges import EdgeKind, Pose
 from ..core.graph import Backend, BackendSettings
-from ..robust import State, make_mode
+from ..robust import RobustMode, State, make_mode
 from ..datasets.stream import Stream
 from .metrics import ate_statistics, max_f_scores, precision_recall, position_rmse
 
@@ -55,14 +55,19 @@ class TrialOutput:
     backend: Backend
     accepted: Dict[int, bool]  # per stream loop-closure ordinal (one the backend refused: False)
     update_seconds: List[float] = field(default_factory=list)  # each iSAM2 update's time, in order
+    index_of: Dict[int, int] = field(default_factory=dict)  # stream loop-closure ordinal -> backend index
 
 
-def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Mapping[str, Any] | None = None,
+def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSettings,
+               params: Mapping[str, Any] | None = None,
                ground_truth: Optional[Mapping[int, Pose]] = None, align: bool = False,
                label: Optional[Dict[str, Any]] = None,
                progress: Optional[Callable[[int, int], None]] = None) -> TrialOutput:
-    """Feed ``stream`` through a Backend in ``mode`` and score the final estimate."""
-    backend = Backend(make_mode(mode, settings.dim, params), settings)
+    """Feed ``stream`` through a Backend in ``mode`` (a name, or a mode built by the caller, e.g. one
+    a benchmark instruments) and score the final estimate."""
+    robust = mode if isinstance(mode, RobustMode) else make_mode(mode, settings.dim, params)
+    name = robust.name
+    backend = Backend(robust, settings)
     start = time.perf_counter()
     reports = []
     total = len(stream.edges)
@@ -97,7 +102,7 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         if decision.state is State.ACCEPTED:
             accepted.add(k)
     rejected = set(weights) - accepted
-    if mode in CONTINUOUS_WEIGHT_MODES:
+    if name in CONTINUOUS_WEIGHT_MODES:
         scores = max_f_scores(weights, false)
     else:
         scores = precision_recall(rejected, false)
@@ -109,7 +114,7 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         rmse = position_rmse(poses, ground_truth) if ground_truth else float("nan")
     label = dict(label or {})
     result = TrialResult(
-        dataset=label.pop("dataset", "stream"), mode=mode, outliers=label.pop("outliers", len(false)),
+        dataset=label.pop("dataset", "stream"), mode=name, outliers=label.pop("outliers", len(false)),
         policy=label.pop("policy", ""), seed=label.pop("seed", 0), poses=len(poses),
         loop_closures=len(weights), rmse_m=rmse, precision=scores.precision, recall=scores.recall,
         accepted=len(accepted), rejected=len(rejected), time_s=elapsed,
@@ -117,4 +122,5 @@ def run_stream(stream: Stream, mode: str, settings: BackendSettings, params: Map
         updates=len(reports), max_update_s=max((r.seconds for r in reports), default=0.0),
         final_passes=backend.final_passes, ate_mean_m=ate_mean,
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
-    return TrialOutput(result, poses, backend, {k: k in accepted for k in weights}, [r.seconds for r in reports])
+    return TrialOutput(result, poses, backend, {k: k in accepted for k in weights}, [r.seconds for r in reports],
+                       index_of)
