@@ -28,7 +28,7 @@ from robust_backend.evaluation.sweep import GROUP_SIZE
 from robust_backend.robust import make_mode
 from robust_backend.robust.base import State
 
-STEPS = ("_agree", "_singles", "_sets", "_lone", "_conflict", "_audit", "_expire")
+STEPS = ("_agree", "_singles", "_sets", "_revisit", "_lone", "_conflict", "_audit", "_expire")
 
 
 def _step_of(frames: List[inspect.FrameInfo]) -> str:

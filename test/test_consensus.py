@@ -300,3 +300,36 @@ def test_a_groups_set_is_searched_again_when_its_members_stop_waiting(monkeypatc
     monkeypatch.setattr(mode, "_waits", lambda final: lambda index: False)
     mode._sets(None, final=False)
     assert tested == [[0, 1, 2, 3, 4]]
+
+
+def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
+    """At the end of the stream a closed group's rejected members that hold a consistent set take
+    the innovation test again and go in where the final map is tight, not where it is loose; an
+    open group, or one already revisited at this accepted set, is not tested (ais2klinik: groups
+    of 5 that expired against a loose map, before the loops around them were closed)."""
+    from robust_backend.robust.consensus import Group
+
+    mode = _mode_on_a_chain()
+    closed, still_open = Group(0, [], [10, 10], [40, 40]), Group(1, [], [50, 50], [75, 75])
+    mode._groups += [closed, still_open]
+    mode._open.append(still_open)
+    for i in range(4):
+        _member(mode, i, 10 + i, 40 + i, 0.0, closed)
+    _member(mode, 4, 14, 44, 20.0, closed)  # 20 m off: consistent with none
+    for i in range(5, 9):
+        _member(mode, i, 45 + i, 70 + i, 0.0, still_open)
+    for i in range(9):
+        mode._reject(i)
+    tested = []
+    loose = [True]
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+                                                                               or (list(members), loose[0])))
+    monkeypatch.setattr(mode, "_scale_known", lambda: True)
+    assert mode._revisit(None) == []  # the final map is loose there: it stays out
+    assert tested == [[0, 1, 2, 3]]
+    assert mode._revisit(None) == [] and len(tested) == 1  # the same accepted set: not again
+    mode._version += 1  # the accepted set changed; the map is tight now
+    loose[0] = False
+    assert mode._revisit(None) == [0, 1, 2, 3]
+    assert [mode._state[i] for i in range(5)] == [State.ACCEPTED] * 4 + [State.REJECTED]
+    assert all(mode._state[i] is State.REJECTED for i in range(5, 9))  # the open group's own tests decide it

@@ -21,6 +21,8 @@ them). Each update, for the loop closures whose keyframes are folded:
 5. **lone**: loop closures alone in a long loop where the map is loose (no group carries them)
    gather in a pool when their group closes; the pool's consistent set goes in when it is most
    of the pool and more than chance would make.
+6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
+   set take the innovation test again against the final map, and go in where it is tight.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise). Until that factor rests on the graph, short loops (within 2
@@ -120,6 +122,7 @@ class Group:
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
     spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older (set by take)
     searched: List[int] = field(default_factory=list)  # the pending members ``best`` was found among
+    revisited: int = -1  # the accepted set's version it was last revisited at (_revisit)
 
     def near(self, older: int, newer: int, window: int) -> bool:
         """Both ends within ``window`` keyframes of the group's, its span (newer - older) within
@@ -158,6 +161,8 @@ class Stats:
     singles: int = 0  # loop closures taken alone by the innovation test
     audited: int = 0  # provisional groups revoked by the audit after a set went in
     lone: int = 0  # loop closures taken as a clique of the lone pool
+    revisited: int = 0  # closed groups tested again at the end of the stream
+    by_revisit: int = 0  # loop closures taken by those tests
 
 
 class ConsensusMode(RobustMode):
@@ -229,6 +234,8 @@ class ConsensusMode(RobustMode):
         self._register(view.estimate)
         agreed = self._agree(view.estimate, final)
         taken = self._singles(view, final) + self._sets(view, final)
+        if final and not (agreed or taken):
+            taken = self._revisit(view)
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -472,6 +479,35 @@ class ConsensusMode(RobustMode):
                     self._accept(index)
                 taken += passed
         return taken
+
+    def _revisit(self, view: GraphView) -> List[int]:
+        """End of the stream: each closed group whose rejected loop closures hold a consistent set
+        of ``consensus.min_support`` takes the innovation test again, against the final map, once
+        per accepted set; it goes in only where that map is tight. A group that expired against a
+        loose map, before the loops around it were closed, is decided by the map that closed them
+        (ais2klinik outlier-free: 23 more true loop closures, objective x126.6 -> x96.7; the
+        group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). One group a
+        round: the next is tested against the map with it."""
+        support = self.config["consensus.min_support"]
+        for g in self._groups:
+            if g in self._open or g.revisited == self._version:
+                continue
+            g.revisited = self._version
+            rejected = [i for i in g.members if self._state.get(i) is State.REJECTED and i not in self._pool][-MAX_GROUP:]
+            if len(rejected) < support:
+                continue
+            best = self._consistent(rejected)
+            if len(best) < support:
+                continue
+            self.stats.revisited += 1
+            passed, loose = self._innovation(best, view)
+            if loose or not self._scale_known() or len(passed) < support:
+                continue
+            for index in passed:
+                self._accept(index)
+            self.stats.by_revisit += len(passed)
+            return passed  # one group per round: the next sees the map with it
+        return []
 
     def _consistent(self, indices: List[int]) -> List[int]:
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
