@@ -19,6 +19,7 @@ latency (compute time of each iSAM2 update: p50 / p99 / max) is what the node re
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import tempfile
@@ -73,8 +74,9 @@ def main(argv=None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         bag = work / f"{args.dataset}_{args.policy}{args.outliers}_seed{args.seed}"
         if not bag.exists():
-            code = dataset_to_bag.main([args.dataset, str(bag), "--outliers", str(args.outliers), "--policy",
-                                        args.policy, "--seed", str(args.seed), "--quiet"])
+            with contextlib.redirect_stdout(sys.stderr):  # its summary line; stdout is this script's JSON
+                code = dataset_to_bag.main([args.dataset, str(bag), "--outliers", str(args.outliers), "--policy",
+                                            args.policy, "--seed", str(args.seed), "--quiet"])
             if code != 0:
                 print(json.dumps({"error": f"dataset_to_bag exited with {code}"}))
                 return 1
