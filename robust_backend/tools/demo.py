@@ -26,7 +26,7 @@ from ..evaluation.plots import plot_paths
 from ..evaluation.sweep import PAPER_PARAMS
 from ..robust import MODES
 
-DEFAULT_MODES = [m for m in ("gauss", "sc", "mm", "dcs", "rrr") if m in MODES]
+DEFAULT_MODES = [m for m in ("gauss", "sc", "mm", "dcs", "rrr", "consensus") if m in MODES]
 Panel = Tuple[str, Dict[int, Pose], List[Tuple[int, int, bool]]]
 
 COLUMNS = [("mode", "{}"), ("poses", "{}"), ("loop_closures", "{}"), ("rmse_m", "{:.3f}"), ("precision", "{:.4f}"),
