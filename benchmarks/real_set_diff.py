@@ -12,39 +12,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Dict, List, Set
 
 import gtsam
-import numpy as np
 
-from robust_backend.core.edges import EdgeKind
-from robust_backend.core.graph import BackendSettings
-from robust_backend.evaluation.metrics import ate_statistics
-from robust_backend.evaluation.run import run_stream
-from robust_backend.evaluation.sources import TrialInput, dataset_input, load_dataset
-from robust_backend.robust.base import between_factor, pose_key
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from convergence import batch_problem, poses_of  # noqa: E402  (the Backend's factors, in batch)
+
+from robust_backend.core.edges import EdgeKind  # noqa: E402
+from robust_backend.core.graph import BackendSettings  # noqa: E402
+from robust_backend.evaluation.metrics import ate_statistics  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.evaluation.sources import TrialInput, dataset_input, load_dataset  # noqa: E402
 
 
 def batch_ate(trial: TrialInput, chosen: Set[int]) -> float:
     """Mean aligned error of the batch LM optimum of the odometry and the loop closures ``chosen``
-    (stream loop-closure ordinals)."""
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    (stream loop-closure ordinals), with the Backend's factors (convergence.batch_problem)."""
     odometry = [e for e in trial.stream.edges if e.kind is EdgeKind.ODOMETRY]
     loops = [e for e in trial.stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
-    first = odometry[0].source
-    graph.add(gtsam.PriorFactorPose2(pose_key(first), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
-    pose = gtsam.Pose2()
-    values.insert(pose_key(first), pose)
-    for e in odometry + [loops[k] for k in sorted(chosen)]:
-        noise = gtsam.noiseModel.Gaussian.Information(np.asarray(e.information))
-        graph.add(between_factor(e, noise, pose_key(e.source), pose_key(e.target)))
-        if e.kind is EdgeKind.ODOMETRY:
-            pose = pose.compose(e.measurement)
-            values.insert(pose_key(e.target), pose)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-    poses = {k: result.atPose2(pose_key(k)) for k in [first] + [e.target for e in odometry]}
-    return ate_statistics(poses, trial.ground_truth)["mean_m"]
+    graph, start = batch_problem(odometry + [loops[k] for k in sorted(chosen)], 2, BackendSettings().prior_sigma)
+    optimum = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
+    keyframes = [odometry[0].source] + [e.target for e in odometry]
+    return ate_statistics(poses_of(optimum, keyframes, 2), trial.ground_truth)["mean_m"]
 
 
 def compare(name: str, modes: List[str]) -> Dict:

@@ -16,17 +16,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Dict, List
 
 import gtsam
 import numpy as np
 
-from robust_backend.core.edges import EdgeKind
-from robust_backend.core.graph import BackendSettings
-from robust_backend.evaluation.run import run_stream
-from robust_backend.evaluation.sources import dataset_input, load_dataset
-from robust_backend.robust.base import between_factor, pose_key
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from convergence import batch_problem  # noqa: E402  (the Backend's factors, in batch)
+
+from robust_backend.core.edges import EdgeKind  # noqa: E402
+from robust_backend.core.graph import BackendSettings  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.evaluation.sources import dataset_input, load_dataset  # noqa: E402
+from robust_backend.robust.base import pose_key  # noqa: E402
 
 
 def components(name: str, mode: str) -> Dict:
@@ -37,21 +41,11 @@ def components(name: str, mode: str) -> Dict:
     loops = [e for e in trial.stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
     odometry = [e for e in trial.stream.edges if e.kind is EdgeKind.ODOMETRY]
     kinds = {"odometry": odometry, "loop_closures": [loops[k] for k, a in sorted(run.accepted.items()) if a]}
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    first = odometry[0].source
-    graph.add(gtsam.PriorFactorPose2(pose_key(first), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
-    pose = gtsam.Pose2()
-    values.insert(pose_key(first), pose)
-    for e in odometry:
-        pose = pose.compose(e.measurement)
-        values.insert(pose_key(e.target), pose)
-    factors = {kind: [] for kind in kinds}
-    for kind, edges in kinds.items():
-        for e in edges:
-            f = between_factor(e, gtsam.noiseModel.Gaussian.Information(np.asarray(e.information)),
-                               pose_key(e.source), pose_key(e.target))
-            graph.add(f)
-            factors[kind].append((f, e))
+    edges = kinds["odometry"] + kinds["loop_closures"]
+    graph, values = batch_problem(edges, 2, BackendSettings().prior_sigma)  # factor 0: the prior
+    n = len(odometry)
+    factors = {"odometry": [(graph.at(1 + i), e) for i, e in enumerate(edges[:n])],
+               "loop_closures": [(graph.at(1 + n + i), e) for i, e in enumerate(edges[n:])]}
     optimum = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
     marginals = gtsam.Marginals(graph, optimum)
     out: Dict = {"set": name, "mode": mode, "accepted": len(kinds["loop_closures"]), "components": {}}
