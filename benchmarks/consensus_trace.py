@@ -21,7 +21,6 @@ import time
 from typing import Any, Dict, List
 
 from robust_backend.core.graph import BackendSettings
-from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.evaluation.run import run_stream
 from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers
 from robust_backend.evaluation.sweep import GROUP_SIZE
@@ -53,8 +52,7 @@ def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, An
         original_set(index, state)
     mode._set = recorded_set
     started = time.perf_counter()
-    run = run_stream(trial.stream, mode, BackendSettings(dim=trial.dim))
-    backend = run.backend
+    run = run_stream(trial.stream, mode, BackendSettings(dim=trial.dim), ground_truth=trial.ground_truth)
     ordinal_of = {index: ordinal for ordinal, index in run.index_of.items()}
     false = set(trial.stream.false_loop_closure_ordinals)
     accepted = {i for i, s in mode._state.items() if s is State.ACCEPTED}
@@ -66,7 +64,7 @@ def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, An
                 "history": history.get(index, [])}
     false_accepted = [row(i) for i in sorted(accepted) if ordinal_of.get(i) in false]
     true_rejected = [row(i) for i in sorted(mode._state) if i not in accepted and ordinal_of.get(i) not in false]
-    rmse = position_rmse(backend.poses(), trial.ground_truth) if trial.ground_truth else None
+    rmse = run.result.rmse_m if trial.ground_truth else None  # run_stream scored it
     last_step = collections.Counter(history[i][-1][2] for i in accepted if history.get(i))
     return {"set": name, "outliers": outliers, "policy": policy, "seed": seed, "params": params,
             "time_s": round(time.perf_counter() - started, 1), "rmse_m": rmse, "accepted": len(accepted),
