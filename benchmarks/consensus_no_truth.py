@@ -65,7 +65,7 @@ def _optimum(name: str, data: str | None):
 
 
 def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None,
-          rate: float | None = None) -> Dict[str, Any]:
+          rate: float | None = None, params: Dict[str, Any] | None = None) -> Dict[str, Any]:
     """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the
     clean graph. With ``rate``, the outliers are that share of the set's true loop closures."""
     dataset, truth, clean, graph, optimum = _optimum(name, data)
@@ -74,7 +74,7 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
     settings = BackendSettings(dim=dataset.dim)
     noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, False, seed), outliers, policy, seed, 10)
     began = time.perf_counter()
-    run = run_stream(noisy.stream, mode, settings, {}, ground_truth=truth)
+    run = run_stream(noisy.stream, mode, settings, params or {}, ground_truth=truth)
     seconds = time.perf_counter() - began
     complete = set(run.poses) >= set(clean.poses)
     objective = float(graph.error(_values({k: run.poses[k] for k in clean.poses if k in run.poses}))) if complete else float("inf")
@@ -85,7 +85,9 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
             "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
             "rmse_to_optimum_m": position_rmse(run.poses, clean.poses), "false_accepted": len(taken & false),
             "true_rejected": len(set(run.accepted) - taken - false), "time_s": seconds,
-            "gauss_clean_time_s": clean.result.time_s,
+            "gauss_clean_time_s": clean.result.time_s, "params": params or {},
+            # consensus: the variance factor its revisits' own cycles show (what noise_scale would be)
+            "revisit_noise": getattr(getattr(run.backend.mode, "stats", None), "revisit_noise", None),
             # a set with ground truth (Manhattan): the RMSE against it over gauss's outlier-free one
             "rmse_ratio": run.result.rmse_m / clean.result.rmse_m if truth else None}
 
@@ -100,12 +102,14 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--policy", default="random")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--data", default=None, help="data directory (default: ../shared/datasets)")
+    p.add_argument("--param", action="append", default=[], help="the mode's parameter KEY=VALUE (e.g. consensus.noise_scale=74)")
     a = p.parse_args(argv)
+    params = {k: float(v) for k, v in (kv.split("=", 1) for kv in a.param)}
     results = []
     for name in a.sets:
         for rate in a.rates or [None]:
             for seed in a.seeds:
-                r = score(name, a.mode, a.outliers, a.policy, seed, a.data, rate)
+                r = score(name, a.mode, a.outliers, a.policy, seed, a.data, rate, params)
                 print(f"{r['set']} {r['outliers']} outliers seed {seed}: objective x{r['objective_ratio']:.3f}, {r['rmse_to_optimum_m']:.3f} m "
                       f"from the optimum, {r['false_accepted']} false accepted, {r['time_s']:.1f} s", file=sys.stderr)
                 results.append(r)

@@ -66,10 +66,15 @@ def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, An
     true_rejected = [row(i) for i in sorted(mode._state) if i not in accepted and ordinal_of.get(i) not in false]
     rmse = run.result.rmse_m if trial.ground_truth else None  # run_stream scored it
     last_step = collections.Counter(history[i][-1][2] for i in accepted if history.get(i))
+    ever_accepted = [i for i, events in history.items() if any(e[0] == "accepted" for e in events)]
+    timeline = sorted((keyframe, state, step, "false" if ordinal_of.get(i) in false else "true",
+                       mode._links[i].source, mode._links[i].target)
+                      for i in ever_accepted for state, keyframe, step in history[i])
     return {"set": name, "outliers": outliers, "policy": policy, "seed": seed, "params": params,
             "time_s": round(time.perf_counter() - started, 1), "rmse_m": rmse, "accepted": len(accepted),
             "accepted_by_step": dict(last_step), "stats": vars(mode.stats), "variance_factor": mode._scale,
-            "false_accepted": false_accepted, "true_rejected": true_rejected}
+            "false_accepted": false_accepted, "true_rejected": true_rejected,
+            "timeline": [list(t) for t in timeline]}
 
 
 def main(argv: List[str] | None = None) -> int:
@@ -80,12 +85,16 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("seed", type=int)
     p.add_argument("--param", action="append", default=[], help="consensus parameter KEY=VALUE")
     p.add_argument("--show", type=int, default=30, help="list at most this many false accepted / true rejected")
+    p.add_argument("--timeline", type=int, default=0,
+                   help="list the first this many decisions on loop closures that were ever accepted "
+                        "(keyframe, state, step, true / false, ends)")
     args = p.parse_args(argv)
     params = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.param)}
     out = trace(args.set, args.outliers, args.policy, args.seed, params)
     for key in ("false_accepted", "true_rejected"):
         out[f"{key}_count"] = len(out[key])
         out[key] = out[key][:args.show]
+    out["timeline"] = out["timeline"][:args.timeline]
     print(json.dumps(out, indent=1))
     return 0
 

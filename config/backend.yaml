@@ -138,3 +138,5 @@
       loose_support: 6
       # [ro] consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by
       scale_prior_dof: 5.0
+      # [ro] consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling
+      noise_scale: 1.0

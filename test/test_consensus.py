@@ -160,6 +160,7 @@ def test_consistent_set_finds_the_run_beside_a_parallel_group():
     ({"consensus.quantile": 1.0}, "consensus.quantile: must be < 1.0"),
     ({"consensus.min_support": 0}, "consensus.min_support: must be >= 1"),
     ({"consensus.agree_scale": "x"}, "expected a number"),
+    ({"consensus.noise_scale": 0}, "consensus.noise_scale: must be > 0"),
 ])
 def test_bad_parameters_are_clear_errors(params, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
@@ -181,6 +182,46 @@ def test_short_loops_everywhere_do_not_wait_for_ever():
     out = run_stream(robot_stream(world), "consensus", BackendSettings(dim=3), {})
     assert out.result.loop_closures == 380
     assert out.result.accepted == 380
+
+
+def _overconfident_grid(outliers: int):
+    """synthetic_grid with every covariance stated 4000 times too small (a front-end sure of itself:
+    the revisits disagree by ~100 times their stated covariance), plus random false ones."""
+    from dataclasses import replace
+
+    world = synthetic.generate("synthetic_grid")
+    world = replace(world, edges=[replace(e, information=np.asarray(e.information) * 4000.0) for e in world.edges])
+    return inject(world, outliers, "random", seed=1) if outliers else world
+
+
+def _consensus_run(world, params):
+    stream = robot_stream(world)
+    backend = Backend(make_mode("consensus", 2, params), BackendSettings(dim=2))
+    backend.run(stream.edges)
+    order = sorted(backend.loop_closures)
+    false = {order[k] for k in stream.false_loop_closure_ordinals}
+    accepted = {i for i in order if backend.decisions[i].state is State.ACCEPTED}
+    return backend, len(order) - len(false), len(accepted - false), len(accepted & false)
+
+
+def test_covariances_stated_too_small_are_reported_and_noise_scale_takes_them(caplog):
+    """At the stated covariances every revisit looks inconsistent and nearly nothing goes in; the
+    mode says by how much (once, in the log and Stats.revisit_noise), and with that as
+    consensus.noise_scale it takes every true one and still none of the false."""
+    world = _overconfident_grid(100)
+    with caplog.at_level("WARNING", logger="robust_backend.robust.consensus"):
+        backend, true, taken, false = _consensus_run(world, {})
+    assert true == 674 and taken < 0.05 * true and false == 0
+    noise = backend.mode.stats.revisit_noise
+    assert 30.0 < noise < 300.0, noise
+    warnings = [r.getMessage() for r in caplog.records if "consensus.noise_scale" in r.getMessage()]
+    assert len(warnings) == 1, warnings
+    backend, true, taken, false = _consensus_run(world, {"consensus.noise_scale": noise})
+    assert taken == true and false == 0
+    clean = Backend(make_mode("gauss", 2, {}), BackendSettings(dim=2))
+    clean.run(robot_stream(_overconfident_grid(0)).edges)
+    truth = world.ground_truth
+    assert position_rmse(backend.poses(), truth) <= 1.01 * position_rmse(clean.poses(), truth)
 
 
 def _lone_world():

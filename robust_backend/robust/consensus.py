@@ -33,6 +33,7 @@ Measurements and the designs tried: docs/consensus.md.
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Set, Tuple
@@ -50,6 +51,8 @@ from .residuals import Residuals
 from .rrr import range_distance
 from .rrr_chain import OdometryChain
 
+log = logging.getLogger(__name__)
+
 DEFAULTS: Dict[str, Any] = {
     "consensus.quantile": 0.999,
     "consensus.agree_scale": 4.0,
@@ -58,6 +61,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.loose_steps": 5.0,
     "consensus.loose_support": 6,
     "consensus.scale_prior_dof": 5.0,
+    "consensus.noise_scale": 1.0,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
@@ -68,6 +72,7 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.loose_steps": "consensus: the map is loose where it knows a relative position only to more than this many odometry steps",
     "consensus.loose_support": "consensus: members a set needs to pass against a loose map path",
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
+    "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
 }
 _VALIDATORS = {
     "consensus.quantile": lambda k, v: P.number(k, v, low=0.5, high=1.0, high_open=True),
@@ -77,6 +82,7 @@ _VALIDATORS = {
     "consensus.loose_steps": lambda k, v: P.number(k, v, low=0.0),
     "consensus.loose_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
+    "consensus.noise_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True, high=1e6),
 }
 #: A group spans at most this many windows at each end (a longer revisit becomes several groups;
 #: the later ones agree with the estimate once the first is in).
@@ -106,6 +112,13 @@ LONE_DENSITY = 20
 #: The lone pool (loop closures alone in a loose map, :meth:`ConsensusMode._lone`) keeps at most
 #: this many, the newest (its clique search grows as the cube).
 MAX_POOL = 150
+#: The revisits' own noise (:meth:`ConsensusMode._measure_noise`) is measured on the first this many
+#: closed groups spanning a long loop, each on its newest NOISE_MEMBERS loop closures.
+NOISE_GROUPS = 25
+NOISE_MEMBERS = 10
+#: The revisits' noise above this many times ``consensus.noise_scale`` (over at least 5 groups) is
+#: logged once: the covariances look too small, or the revisits are false.
+NOISE_WARNING = 10.0
 
 
 @dataclass
@@ -163,6 +176,7 @@ class Stats:
     lone: int = 0  # loop closures taken as a clique of the lone pool
     revisited: int = 0  # closed groups tested again at the end of the stream
     by_revisit: int = 0  # loop closures taken by those tests
+    revisit_noise: float = 0.0  # median variance factor the revisits' own cycles show (0: not measured yet)
 
 
 class ConsensusMode(RobustMode):
@@ -193,7 +207,10 @@ class ConsensusMode(RobustMode):
         self._group_of: Dict[int, Group] = {}
         self._pairs: Dict[tuple, float] = {}  # cycle chi2 of a pair (at the stated covariances)
         self._audited = -1  # the accepted set's version the provisional groups were audited at
-        self._scale = 1.0  # the variance factor the accepted graph shows (_refresh_scale)
+        self._noise_scale = self.config["consensus.noise_scale"]
+        self._scale = self._noise_scale  # the variance factor the accepted graph shows (_refresh_scale)
+        self._group_noise: List[float] = []  # each measured group's variance factor (_measure_noise)
+        self._warned = False
         self._in_graph: set = set()
         self._changed: set = set()
         self._version = 0  # accepted set changes: rejected ones are re-tested
@@ -245,11 +262,14 @@ class ConsensusMode(RobustMode):
 
     def _refresh_scale(self, view: GraphView) -> None:
         """The variance factor of the graph (odometry and accepted loop closures): its chi2 over
-        its redundancy, with ``consensus.scale_prior_dof`` degrees of freedom at 1 (few loop
-        closures say little), within [SCALE_FLOOR, 1]. Every test compares its chi2 with the bound
-        times this: datasets state covariances far larger than their noise (the outlier-free
-        Manhattan optimum has chi2 / redundancy 0.023, City10000 0.016), and at the stated ones a
-        false loop closure between places metres apart passes."""
+        its redundancy, with ``consensus.scale_prior_dof`` degrees of freedom at
+        ``consensus.noise_scale`` (few loop closures say little), within [SCALE_FLOOR, noise_scale].
+        Every test compares its chi2 with the bound times this: datasets state covariances far
+        larger than their noise (the outlier-free Manhattan optimum has chi2 / redundancy 0.023,
+        City10000 0.016), and at the stated ones a false loop closure between places metres apart
+        passes. Never above ``noise_scale``: a false loop closure that went in raises the graph's
+        chi2, and a factor that followed would let the next ones in (a factor above 1 from the
+        data alone was tried: docs/consensus.md)."""
         if view.factors is None:
             return
         try:
@@ -258,7 +278,8 @@ class ConsensusMode(RobustMode):
             return
         prior = self.config["consensus.scale_prior_dof"]
         redundancy = self.dof * len(self._in_graph)
-        self._scale = min(1.0, max(SCALE_FLOOR, (chi2 + prior) / (redundancy + prior)))
+        ceiling = self._noise_scale
+        self._scale = min(ceiling, max(SCALE_FLOOR, (chi2 + prior * ceiling) / (redundancy + prior)))
 
     def _scale_known(self) -> bool:
         """The variance factor rests on the graph (the accepted loop closures' redundancy reached
@@ -382,12 +403,37 @@ class ConsensusMode(RobustMode):
                 still.append(g)
                 continue
             closed.append(g)
+            self._measure_noise(g)
             for index in g.members:
                 if self._state.get(index) is State.PENDING:
                     self._reject(index)
                     self.stats.expired += 1
         self._open = still
         return closed
+
+    def _measure_noise(self, group: Group) -> None:
+        """The variance factor a closed group's own cycles show: the median of its members' pairwise
+        cycle chi2 over the chi2 median (a revisit's loop closures check each other through the
+        odometry at both ends). Measured on the first NOISE_GROUPS groups spanning a long loop (short
+        ones are where local outliers are) with ``consensus.min_support`` members; their median is
+        ``Stats.revisit_noise``, logged once when it is NOISE_WARNING times ``consensus.noise_scale``.
+        It matches the optimum's factor on true revisits (Manhattan 0.022 vs 0.023, Intel 0.20,
+        sphere_bignoise 73.6 vs 77) but false groups show the same magnitudes (Ring + 1000 random:
+        groups of random outliers 1.3 - 600), so it only reports: a user sets noise_scale."""
+        members = group.members[-NOISE_MEMBERS:]
+        if len(self._group_noise) >= NOISE_GROUPS or len(members) < self.config["consensus.min_support"]:
+            return
+        if self._links[members[0]].target - self._links[members[0]].source <= self.reach:
+            return
+        chi2 = [self._pair_chi2(i, j) for a, i in enumerate(members) for j in members[a + 1:]]
+        self._group_noise.append(float(np.median(chi2)) / chi2_quantile(0.5, self.dof))
+        self.stats.revisit_noise = float(np.median(self._group_noise))
+        if not self._warned and len(self._group_noise) >= 5 and self.stats.revisit_noise > NOISE_WARNING * self._noise_scale:
+            self._warned = True
+            log.warning("consensus: the revisits' loop closures disagree with each other through the odometry "
+                        "by %.3g times their stated covariance (median of %d groups): the covariances look too "
+                        "small (parameter consensus.noise_scale), or these revisits are false",
+                        self.stats.revisit_noise / self._noise_scale, len(self._group_noise))
 
     # ------------------------------------------------------------------ lone loop closures
     def _lone(self, view: GraphView, closed: List[Group]) -> List[int]:
@@ -512,13 +558,15 @@ class ConsensusMode(RobustMode):
     def _consistent(self, indices: List[int]) -> List[int]:
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
         group are near each other at both ends, so their cycles are short)."""
-        def agree(i: int, j: int) -> bool:
-            key = (i, j) if i < j else (j, i)
-            hit = self._pairs.get(key)
-            if hit is None:
-                hit = self._pairs[key] = cycle_chi2(self.chain, self._links[i], self._links[j])[0]
-            return hit <= self.single_bound * self._scale
-        return consistent_set(indices, agree)
+        return consistent_set(indices, lambda i, j: self._pair_chi2(i, j) <= self.single_bound * self._scale)
+
+    def _pair_chi2(self, i: int, j: int) -> float:
+        """The cycle chi2 of two loop closures (at the stated covariances), computed once."""
+        key = (i, j) if i < j else (j, i)
+        hit = self._pairs.get(key)
+        if hit is None:
+            hit = self._pairs[key] = cycle_chi2(self.chain, self._links[i], self._links[j])[0]
+        return hit
 
     def _map_test(self, members: List[int], view: GraphView) -> List[int]:
         """The set through the innovation test, with ``consensus.loose_support`` members needed
