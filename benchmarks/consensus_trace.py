@@ -39,8 +39,9 @@ def _step_of(frames: List[inspect.FrameInfo]) -> str:
     return "?"
 
 
-def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, Any]) -> Dict[str, Any]:
-    dataset = with_outliers(load_dataset(name), outliers, policy, GROUP_SIZE, True, seed)
+def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, Any],
+          perfect: bool = True) -> Dict[str, Any]:
+    dataset = with_outliers(load_dataset(name), outliers, policy, GROUP_SIZE, perfect, seed)
     trial = dataset_input(dataset, outliers, policy, seed, GROUP_SIZE)
     mode = make_mode("consensus", trial.dim, params)
     history: Dict[int, List[tuple]] = collections.defaultdict(list)
@@ -88,9 +89,11 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--timeline", type=int, default=0,
                    help="list the first this many decisions on loop closures that were ever accepted "
                         "(keyframe, state, step, true / false, ends)")
+    p.add_argument("--noisy", action="store_true",
+                   help="outliers with noisy measurements (consensus_no_truth.py's) instead of perfect identities (the sweep's)")
     args = p.parse_args(argv)
     params = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.param)}
-    out = trace(args.set, args.outliers, args.policy, args.seed, params)
+    out = trace(args.set, args.outliers, args.policy, args.seed, params, perfect=not args.noisy)
     for key in ("false_accepted", "true_rejected"):
         out[f"{key}_count"] = len(out[key])
         out[key] = out[key][:args.show]
