@@ -155,5 +155,17 @@ def transform_to_pose(msg: Any, dim: int) -> Pose:
 
 def pose_message(types: MessageTypes, frame: str, child: str, stamp: float, pose: Pose, twist: Any = None) -> Any:
     """The ``pose`` output: nav_msgs/Odometry of the robot in the map frame, the odometry
-    message's twist passed through, the pose covariance not estimated (zeros)."""
-    return odometry_message(types, frame, child, stamp, pose, np.zeros(36), twist)
+    message's twist passed through (copied into ``types``: the odom message may be decoded by
+    another library), the pose covariance not estimated (zeros)."""
+    return odometry_message(types, frame, child, stamp, pose, np.zeros(36),
+                            None if twist is None else _twist_copy(types, twist))
+
+
+def _twist_copy(types: MessageTypes, twist: Any) -> Any:
+    """A geometry_msgs/TwistWithCovariance of ``types`` with the fields of ``twist`` (any library's)."""
+    def vector(v: Any) -> Any:
+        return types.new("geometry_msgs/msg/Vector3", x=float(v.x), y=float(v.y), z=float(v.z))
+    return types.new("geometry_msgs/msg/TwistWithCovariance",
+                     twist=types.new("geometry_msgs/msg/Twist", linear=vector(twist.twist.linear),
+                                     angular=vector(twist.twist.angular)),
+                     covariance=np.asarray(twist.covariance, dtype=np.float64).reshape(36))

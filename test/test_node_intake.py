@@ -123,6 +123,27 @@ def test_edges_are_queued_while_the_burst_is_still_taken():
 
 
 @pytest.mark.parametrize("rosbags", [True, False])
+def test_pose_passes_the_twist_of_a_raw_odom_message_through(rosbags, monkeypatch):
+    """``odom`` is raw too: its message may be rosbags' (or rclpy's); ``pose`` (rclpy) carries its
+    twist, copied field by field."""
+    from msg_adapters.odom import pose_message
+
+    if not rosbags:
+        def missing():
+            raise ImportError("No module named 'rosbags'")
+        monkeypatch.setattr(message_types, "default_rosbags_types", missing)
+    decode = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
+    sent = _msg(0, 1, 3.5, EdgeKind.ODOMETRY)
+    sent.twist.twist.linear.x, sent.twist.twist.angular.z = 0.75, -0.25
+    sent.twist.covariance = [float(k) for k in range(36)]
+    odom = decode(serialize_message(sent))
+    out = pose_message(rclpy_types(), "map", "base_link", 3.5, gtsam.Pose2(1.0, 2.0, 0.5), odom.twist)
+    assert isinstance(out, Odometry)
+    assert (out.twist.twist.linear.x, out.twist.twist.angular.z) == (0.75, -0.25)
+    assert list(out.twist.covariance) == [float(k) for k in range(36)]
+
+
+@pytest.mark.parametrize("rosbags", [True, False])
 def test_raw_edges_decode_alike_with_or_without_rosbags(rosbags, monkeypatch):
     """The edge readers are raw: rosbags decodes them, or rclpy's deserialize_message on a Jazzy
     install without rosbags; both read the same fields, and bytes that are no Odometry are a

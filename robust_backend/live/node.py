@@ -225,9 +225,9 @@ class BackendNode(Node):
         self.create_service(Trigger, "~/reset", self._reset, callback_group=services)
 
     def _create_odom_interfaces(self, intake: Any, odom_qos: QoSProfile, depth: int, latched: QoSProfile) -> None:
-        """The robot path (docs/front_end.md): ``odom`` in (the edges' QoS: a burst loses nothing);
-        ``keyframes``, ``map_to_odom``, ``pose`` (and /tf) out."""
-        self.create_subscription(Odometry, "odom", self._receive_odom, odom_qos, callback_group=intake)
+        """The robot path (docs/front_end.md): ``odom`` in (the edges' QoS: a burst loses nothing;
+        raw, decoded as the edges are); ``keyframes``, ``map_to_odom``, ``pose`` (and /tf) out."""
+        self.create_subscription(Odometry, "odom", self._receive_odom, odom_qos, callback_group=intake, raw=True)
         self.keyframes_pub = self.create_publisher(
             Odometry, "keyframes", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                                               reliability=ReliabilityPolicy.RELIABLE,
@@ -334,9 +334,16 @@ class BackendNode(Node):
         return time.monotonic(), edge
 
     # ------------------------------------------------------ odom input
-    def _receive_odom(self, msg: Odometry) -> None:
-        """``odom`` callback: keyframes and odometry edges (Keyframer), waiting loop closures by stamp
-        tried again, then ``pose`` (and /tf) with the current map correction. Never raises."""
+    def _receive_odom(self, raw: bytes) -> None:
+        """``odom`` callback (serialized, decoded by cdr_decoder as the edges are): keyframes and
+        odometry edges (Keyframer), waiting loop closures by stamp tried again, then ``pose`` (and
+        /tf) with the current map correction. Never raises."""
+        try:
+            msg = self._decode_odometry(raw)
+        except AdapterError as err:
+            self._count(err.reason)
+            self.get_logger().warning(f"refused odom message: {err} [{err.reason}]")
+            return
         try:
             with self._odom_lock:
                 self._take_odom(msg)
