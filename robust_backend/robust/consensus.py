@@ -218,6 +218,7 @@ class ConsensusMode(RobustMode):
         self._single_tested: Set[int] = set()
         self._touched: tuple = (-1, [])  # (version, sorted ordinals touched by accepted loop closures)
         self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
+        self._step_lengths: List[float] = []  # translation of odometry step k -> k + 1, in order
         self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
 
@@ -632,12 +633,16 @@ class ConsensusMode(RobustMode):
         return taken
 
     def _step_length(self) -> float:
-        """Median translation of one odometry edge (the unit of consensus.loose_steps)."""
+        """Median translation of one odometry edge over the newest 1000 (the unit of
+        consensus.loose_steps); each edge's length measured once (recomputing the window per
+        query was 0.55 s of Manhattan + 1000 random's 8.6 s)."""
         n = len(self.chain.dead_reckoning)
         if self._steps[0] != n:
             dr = self.chain.dead_reckoning
-            lengths = [np.linalg.norm(dr[k - 1].between(dr[k]).translation()) for k in range(max(1, n - 1000), n)]
-            self._steps = (n, float(np.median(lengths)) if lengths else 1.0)
+            for k in range(max(1, len(self._step_lengths) + 1), n):
+                self._step_lengths.append(float(np.linalg.norm(dr[k - 1].between(dr[k]).translation())))
+            window = self._step_lengths[max(0, n - 1 - 1000):]
+            self._steps = (n, float(np.median(window)) if window else 1.0)
         return max(self._steps[1], 1e-6)
 
     def _relative_covariance(self, link: Link, view: GraphView) -> Optional[np.ndarray]:
