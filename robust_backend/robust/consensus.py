@@ -216,7 +216,8 @@ class ConsensusMode(RobustMode):
         self._version = 0  # accepted set changes: rejected ones are re-tested
         self._retested = 0
         self._single_tested: Set[int] = set()
-        self._touched: tuple = (-1, [])  # (version, sorted ordinals touched by accepted loop closures)
+        self._touched: List[int] = []  # sorted ordinals touched by accepted revisits (_set)
+        self._touch_count: Dict[int, int] = {}  # accepted revisits touching each of them
         self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
         self._step_lengths: List[float] = []  # translation of odometry step k -> k + 1, in order
         self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
@@ -381,15 +382,10 @@ class ConsensusMode(RobustMode):
         return agreed
 
     def _touched_ordinals(self) -> List[int]:
-        """Sorted keyframe ordinals the accepted revisits (spanning more than 2 windows) touch,
-        rebuilt when the accepted set changed."""
-        if self._touched[0] != self._version:
-            reach = self.reach
-            ends = {end for i, s in self._state.items() if s is State.ACCEPTED
-                    and self._links[i].target - self._links[i].source > reach
-                    for end in (self._links[i].source, self._links[i].target)}
-            self._touched = (self._version, sorted(ends))
-        return self._touched[1]
+        """Sorted keyframe ordinals the accepted revisits (spanning more than 2 windows) touch, kept
+        as they are accepted and rejected (:meth:`_set`; rebuilding it from every state at each
+        change was 4 s of City10000 + 1000 random's run)."""
+        return list(self._touched)
 
     def _expire(self, everything: bool) -> List[Group]:
         """Groups whose window the stream has passed (all: ``everything``): their pending are
@@ -768,9 +764,26 @@ class ConsensusMode(RobustMode):
             self._version += 1
 
     def _set(self, index: int, state: State) -> None:
-        if self._state.get(index) is not state:
+        before = self._state.get(index)
+        if before is not state:
             self._state[index] = state
             self._changed.add(index)
+            link = self._links[index]
+            if (state is State.ACCEPTED or before is State.ACCEPTED) and link.target - link.source > self.reach:
+                for end in (link.source, link.target):
+                    self._touch(end, 1 if state is State.ACCEPTED else -1)
+
+    def _touch(self, ordinal: int, change: int) -> None:
+        """One more (+1) or one fewer (-1) accepted revisit touching ``ordinal``."""
+        count = self._touch_count.get(ordinal, 0) + change
+        if count and not self._touch_count.get(ordinal):
+            bisect.insort(self._touched, ordinal)
+        elif not count:
+            self._touched.pop(bisect.bisect_left(self._touched, ordinal))
+        if count:
+            self._touch_count[ordinal] = count
+        else:
+            del self._touch_count[ordinal]
 
     def _selection(self) -> Selection:
         """Accepted loop closures enter the graph, revoked ones leave it, the rest only change state."""

@@ -32,26 +32,30 @@ class MapPaths:
         self.chain = chain
         self._step_trace: List[float] = [0.0]  # prefix sums of the odometry's per-edge covariance trace
         self._links: Dict[int, Link] = {}  # group id -> its link
+        self._weights: Dict[int, float] = {}  # group id -> its link's covariance trace
         self._junctions: List[int] = []
         self._adjacent: Dict[int, List[Tuple[int, float, int]]] = {}
         self._stale = False  # links changed since the junctions were built (built on the next query)
 
     def add(self, group: int, link: Link) -> None:
         self._links[group] = link
+        self._weights[group] = float(np.trace(link.covariance))
         self._stale = True
 
     def remove(self, group: int) -> None:
         self._links.pop(group, None)
+        self._weights.pop(group, None)
         self._stale = True
 
     def _rebuild(self) -> None:
         """The junctions and adjacency of the current links (City10000: rebuilt on each of 1570
-        adds, 9.2 s of its run, before it waited for a query)."""
+        adds, 9.2 s of its run, before it waited for a query; each link's weight is kept from its
+        add: the traces were half of the rest)."""
         self._stale = False
         self._junctions = sorted({end for l in self._links.values() for end in (l.source, l.target)})
         self._adjacent = {}
         for group, l in self._links.items():
-            w = float(np.trace(l.covariance))
+            w = self._weights[group]
             self._adjacent.setdefault(l.source, []).append((l.target, w, group))
             self._adjacent.setdefault(l.target, []).append((l.source, w, group))
 

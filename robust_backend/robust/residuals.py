@@ -49,23 +49,41 @@ def se2_log_errors(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.stack([vx, vy, w], axis=1)
 
 
+class _Rows:
+    """A numpy array that grows by doubling: appending a row is amortised O(1) and the array so far
+    is a view (rebuilding it from lists after each update's new loop closures was 4 s of
+    City10000 + 1000 random's consensus run)."""
+
+    def __init__(self, shape: tuple, dtype: type = float) -> None:
+        self._data = np.zeros((16,) + shape, dtype=dtype)
+        self._n = 0
+
+    def append(self, row) -> None:
+        if self._n == len(self._data):
+            self._data = np.concatenate([self._data, np.zeros_like(self._data)])
+        self._data[self._n] = row
+        self._n += 1
+
+    def view(self) -> np.ndarray:
+        return self._data[:self._n]
+
+
 class Residuals:
     """The loop closures a mode has put in the graph, and their chi^2 at an estimate (cached)."""
 
     def __init__(self, dim: int) -> None:
         self.dim = dim
         self.row_of: Dict[int, int] = {}
-        self._source: List[int] = []
-        self._target: List[int] = []
-        self._z: List[np.ndarray] = []
-        self._info: List[np.ndarray] = []
+        self._source = _Rows((), np.int64)
+        self._target = _Rows((), np.int64)
+        self._z = _Rows((3,))  # SE(2): x, y, theta of each measurement
+        self._info = _Rows((3, 3))
         self._factors: List[gtsam.NonlinearFactor] = []  # SE(3): native Gaussian factors
-        self._arrays = None
         self._cache_estimate = None  # held, so its id cannot be reused while cached
         self._cache_chi2 = np.zeros(0)
 
     def __len__(self) -> int:
-        return len(self._source)
+        return len(self._source.view())
 
     def add(self, lc: LoopClosure) -> int:
         """Register a loop closure (idempotent); returns its row."""
@@ -73,7 +91,7 @@ class Residuals:
         if row is not None:
             return row
         e = lc.edge
-        row = len(self._source)
+        row = len(self)
         self.row_of[lc.index] = row
         self._source.append(e.source)
         self._target.append(e.target)
@@ -82,7 +100,6 @@ class Residuals:
             self._info.append(np.asarray(e.information, dtype=float))
         else:
             self._factors.append(between_factor(e, gaussian_noise(e.information), pose_key(e.source), pose_key(e.target)))
-        self._arrays = None
         self._cache_estimate = None
         return row
 
@@ -108,9 +125,7 @@ class Residuals:
         return np.array([2.0 * self._factors[r].error(estimate) for r in rows])
 
     def _chi2_se2(self, estimate: gtsam.Values) -> np.ndarray:
-        if self._arrays is None:
-            self._arrays = (np.array(self._source), np.array(self._target), np.array(self._z), np.array(self._info))
-        source, target, z, info = self._arrays
+        source, target, z, info = self._source.view(), self._target.view(), self._z.view(), self._info.view()
         poses = gtsam.utilities.extractPose2(estimate)
         ids = pose_rows(estimate)
         rows_i = np.searchsorted(ids, source)
