@@ -299,3 +299,16 @@ def test_a_lost_odometry_message_does_not_end_the_map(tmp_path):
     gap = [line for line in run.log.splitlines() if "odometry_gap" in line]
     assert len(gap) == 1 and f"keyframe {lost_edge.source}" in gap[0] and "WARN" in gap[0], gap
     assert run.returncode == 0 and "ERROR" not in run.log
+
+
+def test_a_modes_warning_reaches_the_node_log(tmp_path):
+    """consensus fed a world whose covariances are stated 4000x too small (test_consensus's): its
+    one "covariances look too small" warning comes out as the node's own WARN line (rclpy, so
+    /rosout), and the node goes on and decides every loop closure."""
+    from test_consensus import _overconfident_grid
+
+    stream = robot_stream(_overconfident_grid(100))
+    rec, log, rc, _, _, _ = run_live(stream, "consensus", tmp_path, timeout=120.0)
+    assert rc == 0 and "Traceback" not in log, log[-3000:]
+    lines = [ln for ln in log.splitlines() if "consensus.noise_scale" in ln]
+    assert len(lines) == 1 and "[WARN]" in lines[0] and "[backend_node]" in lines[0], lines

@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import ctypes
 import heapq
+import logging
 import os
 import signal
 import sys
@@ -110,6 +111,27 @@ class Inbox:
         return len(self._items)
 
 
+class _ModeLogs(logging.Handler):
+    """The robust modes' log records (e.g. consensus's "covariances look too small", rrr's worker
+    fallback) as the node's rclpy log lines, so they reach /rosout: the modes know no rclpy."""
+
+    def __init__(self, logger: Any) -> None:
+        super().__init__(logging.INFO)
+        self._logger = logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage()
+            if record.levelno >= logging.ERROR:
+                self._logger.error(text)
+            elif record.levelno >= logging.WARNING:
+                self._logger.warning(text)
+            else:
+                self._logger.info(text)
+        except Exception:  # noqa: BLE001  (logging must never raise into a mode)
+            self.handleError(record)
+
+
 def _descriptor(spec: P.ParamSpec) -> ParameterDescriptor:
     text = spec.description + (f" (one of: {', '.join(spec.choices)})" if spec.choices else "")
     d = ParameterDescriptor(name=spec.name, description=text, read_only=spec.read_only)
@@ -125,6 +147,11 @@ class BackendNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(P.NODE_NAME, **kwargs)
+        modes_logger = logging.getLogger("robust_backend.robust")
+        for handler in [h for h in modes_logger.handlers if isinstance(h, _ModeLogs)]:
+            modes_logger.removeHandler(handler)  # a node made before this one in the process
+        modes_logger.addHandler(_ModeLogs(self.get_logger()))
+        modes_logger.setLevel(logging.INFO)
         self.specs = P.node_parameters()
         self.values = self._declare_parameters()
         try:
