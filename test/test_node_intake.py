@@ -122,17 +122,22 @@ def test_edges_are_queued_while_the_burst_is_still_taken():
     assert len(fake.inbox) == 50 + len(loops) and seen[-1] >= 40  # queued as they were taken
 
 
+def _odometry_decoder(rosbags: bool, monkeypatch):
+    """The node's raw Odometry decoder, with rosbags, or as on a Jazzy install without it."""
+    if not rosbags:
+        def missing():
+            raise ImportError("No module named 'rosbags'")
+        monkeypatch.setattr(message_types, "default_rosbags_types", missing)
+    return cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
+
+
 @pytest.mark.parametrize("rosbags", [True, False])
 def test_pose_passes_the_twist_of_a_raw_odom_message_through(rosbags, monkeypatch):
     """``odom`` is raw too: its message may be rosbags' (or rclpy's); ``pose`` (rclpy) carries its
     twist, copied field by field."""
     from msg_adapters.odom import pose_message
 
-    if not rosbags:
-        def missing():
-            raise ImportError("No module named 'rosbags'")
-        monkeypatch.setattr(message_types, "default_rosbags_types", missing)
-    decode = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
+    decode = _odometry_decoder(rosbags, monkeypatch)
     sent = _msg(0, 1, 3.5, EdgeKind.ODOMETRY)
     sent.twist.twist.linear.x, sent.twist.twist.angular.z = 0.75, -0.25
     sent.twist.covariance = [float(k) for k in range(36)]
@@ -148,11 +153,7 @@ def test_raw_edges_decode_alike_with_or_without_rosbags(rosbags, monkeypatch):
     """The edge readers are raw: rosbags decodes them, or rclpy's deserialize_message on a Jazzy
     install without rosbags; both read the same fields, and bytes that are no Odometry are a
     bad_message, not an exception out of the callback."""
-    if not rosbags:
-        def missing():
-            raise ImportError("No module named 'rosbags'")
-        monkeypatch.setattr(message_types, "default_rosbags_types", missing)
-    decode = cdr_decoder("nav_msgs/msg/Odometry", lambda raw: deserialize_message(raw, Odometry))
+    decode = _odometry_decoder(rosbags, monkeypatch)
     msg = _msg(3, 7, 12.25, EdgeKind.LOOP_CLOSURE)
     back = decode(serialize_message(msg))
     assert (back.header.frame_id, back.child_frame_id) == ("3", "7")
