@@ -25,7 +25,8 @@ them). Each update, for the loop closures whose keyframes are folded:
    set take the innovation test again against the final map, and go in where it is tight.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
-covariances far above their noise). Until that factor rests on the graph, short loops (within 2
+covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
+mode measures and logs how far its revisits' cycles say it is off). Until that factor rests on the graph, short loops (within 2
 windows, where local outliers are) wait: at the stated noise a local outlier fits. A group below
 its support when its window has passed is rejected (re-tested by agree later).
 Measurements and the designs tried: docs/consensus.md.
