@@ -433,3 +433,20 @@ def test_edges_without_vertices_get_chained_initial(tmp_path: Path) -> None:
                     "EDGE_SE2 2 0 0 0 0 1 0 0 1 0 1\n")
     ds = readers.read_graph(path)
     assert ds.initial[2].x() == pytest.approx(1.0) and ds.initial[2].y() == pytest.approx(1.0)
+
+
+def test_evaluate_says_what_a_gap_in_the_odometry_left_out(tmp_path: Path, capsys) -> None:
+    """A graph file whose odometry has a gap (as SE-Sync's ais2klinik, 7289 -> 7290 missing): the
+    keyframes after it cannot join the chain; evaluate says how many edges were refused and how
+    many of the stream's keyframes the graph holds, instead of only a shorter path."""
+    from robust_backend.tools import evaluate
+
+    info = "100 0 0 100 0 100"
+    lines = [f"VERTEX_SE2 {i} {float(i)} 0 0" for i in range(6)]
+    lines += [f"EDGE_SE2 {i} {i + 1} 1 0 0 {info}" for i in (0, 1, 3, 4)]  # no 2 -> 3
+    lines += [f"EDGE_SE2 0 5 5 0 0 {info}", f"EDGE_SE2 0 2 2 0 0 {info}"]
+    graph = tmp_path / "gap.g2o"
+    graph.write_text("\n".join(lines) + "\n")
+    assert evaluate.main(["--dataset", str(graph), "--mode", "gauss"]) == 0
+    err = capsys.readouterr().err
+    assert "evaluate: gap/gauss: 3 edges refused (future_keyframe 3); the graph holds 3 of the stream's 6 keyframes" in err, err

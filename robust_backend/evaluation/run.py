@@ -58,6 +58,19 @@ class TrialOutput:
     index_of: Dict[int, int] = field(default_factory=dict)  # stream loop-closure ordinal -> backend index
 
 
+def refusals(out: TrialOutput, stream: Stream) -> Optional[str]:
+    """One line on the edges of ``stream`` the backend refused, by reason, and how many of the
+    stream's keyframes the graph holds; None when it took every edge. A dataset whose odometry has
+    a gap (SE-Sync's ais2klinik: no edge 7289 -> 7290) leaves everything after it out of the graph:
+    the table alone would only show fewer poses."""
+    if not out.backend.rejected:
+        return None
+    reasons = ", ".join(f"{reason} {count}" for reason, count in out.backend.rejected.most_common())
+    keyframes = {k for e in stream.edges for k in (e.source, e.target)}
+    return (f"{sum(out.backend.rejected.values())} edges refused ({reasons}); the graph holds "
+            f"{len(out.poses)} of the stream's {len(keyframes)} keyframes")
+
+
 def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSettings,
                params: Mapping[str, Any] | None = None,
                ground_truth: Optional[Mapping[int, Pose]] = None, align: bool = False,

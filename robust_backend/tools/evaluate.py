@@ -151,7 +151,7 @@ def settings_from(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
-    from ..evaluation.run import run_stream
+    from ..evaluation.run import refusals, run_stream
 
     modes = args.mode or ["gauss"]
     for m in modes:
@@ -166,6 +166,9 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
         out = run_stream(trial.stream, mode, settings, params, trial.ground_truth, align=trial.align, label=label,
                          progress=_progress(f"{trial.name}/{mode}", args.quiet))
         results.append(out.result.to_dict())
+        refused = refusals(out, trial.stream)
+        if refused and not args.quiet:
+            print(f"evaluate: {trial.name}/{mode}: {refused}", file=sys.stderr)
     return results
 
 
