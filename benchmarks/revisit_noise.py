@@ -3,7 +3,7 @@ not set its variance factor from it (JSON).
 
 Runs consensus on a set (with outliers), then for every closed group spanning a long loop with at
 least 3 members: the median of its (newest 40) members' pairwise cycle chi2 over the chi2 median
-(the variance factor the group's cycles show; what ``Stats.revisit_noise`` takes the median of over
+(the variance factor the group's cycles show; what ``Stats.revisit_noise`` takes the lower quartile of over
 the first 25 groups), split by whether the group holds true loop closures, false ones or both.
 
     python benchmarks/revisit_noise.py SET OUTLIERS POLICY SEED

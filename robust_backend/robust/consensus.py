@@ -118,8 +118,12 @@ MAX_POOL = 150
 NOISE_GROUPS = 25
 NOISE_MEMBERS = 10
 #: The revisits' noise above this many times ``consensus.noise_scale`` (over at least 5 groups) is
-#: logged once: the covariances look too small, or the revisits are false.
+#: logged once, while fewer than NOISE_TAKEN of the loop closures so far went in: the covariances
+#: look too small (or the revisits are false). A thousand random outliers in a small world make
+#: groups of their own that show hundreds (CSAIL / Sphere400 + 1000: 39 / 155 by the lower
+#: quartile) while the true ones go in; where the covariances are too small nothing does.
 NOISE_WARNING = 10.0
+NOISE_TAKEN = 0.01
 
 
 @dataclass
@@ -177,7 +181,7 @@ class Stats:
     lone: int = 0  # loop closures taken as a clique of the lone pool
     revisited: int = 0  # closed groups tested again at the end of the stream
     by_revisit: int = 0  # loop closures taken by those tests
-    revisit_noise: float = 0.0  # median variance factor the revisits' own cycles show (0: not measured yet)
+    revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
 
 
 class ConsensusMode(RobustMode):
@@ -413,8 +417,11 @@ class ConsensusMode(RobustMode):
         """The variance factor a closed group's own cycles show: the median of its members' pairwise
         cycle chi2 over the chi2 median (a revisit's loop closures check each other through the
         odometry at both ends). Measured on the first NOISE_GROUPS groups spanning a long loop (short
-        ones are where local outliers are) with ``consensus.min_support`` members; their median is
-        ``Stats.revisit_noise``, logged once when it is NOISE_WARNING times ``consensus.noise_scale``.
+        ones are where local outliers are) with ``consensus.min_support`` members; their lower
+        quartile (the most self-consistent quarter: groups of random outliers, which a thousand of
+        them make in a small world, show hundreds; Intel / CSAIL / Sphere400 + 1000 random 162 /
+        110 / 313 by the median) is ``Stats.revisit_noise``, logged once when it is NOISE_WARNING
+        times ``consensus.noise_scale`` and almost nothing went in (NOISE_TAKEN).
         It matches the optimum's factor on true revisits (Manhattan 0.022 vs 0.023, Intel 0.20,
         sphere_bignoise 73.6 vs 77) but false groups show the same magnitudes (Ring + 1000 random:
         groups of random outliers 1.3 - 600), so it only reports: a user sets noise_scale."""
@@ -425,11 +432,12 @@ class ConsensusMode(RobustMode):
             return
         chi2 = [self._pair_chi2(i, j) for a, i in enumerate(members) for j in members[a + 1:]]
         self._group_noise.append(float(np.median(chi2)) / chi2_quantile(0.5, self.dof))
-        self.stats.revisit_noise = float(np.median(self._group_noise))
-        if not self._warned and len(self._group_noise) >= 5 and self.stats.revisit_noise > NOISE_WARNING * self._noise_scale:
+        self.stats.revisit_noise = float(np.percentile(self._group_noise, 25))
+        if not self._warned and len(self._group_noise) >= 5 and self.stats.revisit_noise > NOISE_WARNING * self._noise_scale \
+                and len(self._in_graph) < NOISE_TAKEN * len(self._links):
             self._warned = True
             log.warning("consensus: the revisits' loop closures disagree with each other through the odometry "
-                        "by %.3g times their stated covariance (median of %d groups): the covariances look too "
+                        "by %.3g times their stated covariance (lower quartile of %d groups): the covariances look too "
                         "small (parameter consensus.noise_scale), or these revisits are false",
                         self.stats.revisit_noise / self._noise_scale, len(self._group_noise))
 
