@@ -36,6 +36,7 @@ from robust_backend.evaluation.metrics import position_rmse  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers  # noqa: E402
 from robust_backend.robust.base import pose_key  # noqa: E402
+from robust_backend.tools.evaluate import parse_params  # noqa: E402
 
 #: The outlier-free sets of ../shared/datasets without ground truth (convergence.OUTLIER_FREE
 #: less those with it and the second copies).
@@ -104,7 +105,7 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="data directory (default: ../shared/datasets)")
     p.add_argument("--param", action="append", default=[], help="the mode's parameter KEY=VALUE (e.g. consensus.noise_scale=74)")
     a = p.parse_args(argv)
-    params = {k: float(v) for k, v in (kv.split("=", 1) for kv in a.param)}
+    params = parse_params(a.param)
     results = []
     for name in a.sets:
         for rate in a.rates or [None]:

@@ -22,10 +22,11 @@ from typing import Any, Dict, List
 
 from robust_backend.core.graph import BackendSettings
 from robust_backend.evaluation.run import run_stream
-from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers
+from robust_backend.evaluation.sources import TrialInput, dataset_input, load_dataset, with_outliers
 from robust_backend.evaluation.sweep import GROUP_SIZE
 from robust_backend.robust import make_mode
 from robust_backend.robust.base import State
+from robust_backend.tools.evaluate import parse_params
 
 STEPS = ("_agree", "_singles", "_sets", "_revisit", "_lone", "_conflict", "_audit", "_expire")
 
@@ -39,10 +40,16 @@ def _step_of(frames: List[inspect.FrameInfo]) -> str:
     return "?"
 
 
+def sweep_trial(name: str, outliers: int, policy: str, seed: int, perfect: bool = True) -> TrialInput:
+    """The set with outliers as the item-4 sweep makes them (groups of GROUP_SIZE; perfect identities
+    unless ``perfect`` is False, as consensus_no_truth.py's)."""
+    dataset = with_outliers(load_dataset(name), outliers, policy, GROUP_SIZE, perfect, seed)
+    return dataset_input(dataset, outliers, policy, seed, GROUP_SIZE)
+
+
 def trace(name: str, outliers: int, policy: str, seed: int, params: Dict[str, Any],
           perfect: bool = True) -> Dict[str, Any]:
-    dataset = with_outliers(load_dataset(name), outliers, policy, GROUP_SIZE, perfect, seed)
-    trial = dataset_input(dataset, outliers, policy, seed, GROUP_SIZE)
+    trial = sweep_trial(name, outliers, policy, seed, perfect)
     mode = make_mode("consensus", trial.dim, params)
     history: Dict[int, List[tuple]] = collections.defaultdict(list)
     original_set = mode._set
@@ -92,7 +99,7 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--noisy", action="store_true",
                    help="outliers with noisy measurements (consensus_no_truth.py's) instead of perfect identities (the sweep's)")
     args = p.parse_args(argv)
-    params = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.param)}
+    params = parse_params(args.param)
     out = trace(args.set, args.outliers, args.policy, args.seed, params, perfect=not args.noisy)
     for key in ("false_accepted", "true_rejected"):
         out[f"{key}_count"] = len(out[key])

@@ -14,18 +14,18 @@ median 353 (lowest 1.3); Ring + 1000 group seed 1: false median 18.6, the true o
 """
 from __future__ import annotations
 
-import itertools
 import json
+import os
 import statistics
 import sys
 from typing import Dict, List
 
-from robust_backend.core.graph import BackendSettings
-from robust_backend.evaluation.run import run_stream
-from robust_backend.evaluation.sources import dataset_input, load_dataset, with_outliers
-from robust_backend.evaluation.sweep import GROUP_SIZE
-from robust_backend.robust import make_mode
-from robust_backend.robust.chi2 import chi2_quantile
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from consensus_trace import sweep_trial  # noqa: E402  (the sweep's trial)
+
+from robust_backend.core.graph import BackendSettings  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.robust import make_mode  # noqa: E402
 
 
 def quartiles(values: List[float]) -> List[float]:
@@ -33,21 +33,18 @@ def quartiles(values: List[float]) -> List[float]:
 
 
 def group_noise(name: str, outliers: int, policy: str, seed: int) -> Dict:
-    dataset = with_outliers(load_dataset(name), outliers, policy, GROUP_SIZE, True, seed)
-    trial = dataset_input(dataset, outliers, policy, seed, GROUP_SIZE)
+    trial = sweep_trial(name, outliers, policy, seed)
     mode = make_mode("consensus", trial.dim, {})
     run = run_stream(trial.stream, mode, BackendSettings(dim=trial.dim))
     ordinal_of = {index: ordinal for ordinal, index in run.index_of.items()}
     false = set(trial.stream.false_loop_closure_ordinals)
-    median = chi2_quantile(0.5, mode.dof)
     rows = []
     for g in mode._groups:
         members = g.members[-40:]
         link = mode._links[members[0]]
         if len(members) < 3 or link.target - link.source <= mode.reach:
             continue
-        factor = statistics.median(mode._pair_chi2(i, j) for i, j in itertools.combinations(members, 2)) / median
-        rows.append((factor, len(members), sum(ordinal_of.get(i) in false for i in members)))
+        rows.append((mode.group_factor(members), len(members), sum(ordinal_of.get(i) in false for i in members)))
     return {"set": name, "outliers": outliers, "policy": policy, "seed": seed, "groups": len(rows),
             "revisit_noise": mode.stats.revisit_noise,
             "true_groups": quartiles([f for f, n, k in rows if k == 0]),

@@ -430,8 +430,7 @@ class ConsensusMode(RobustMode):
             return
         if self._links[members[0]].target - self._links[members[0]].source <= self.reach:
             return
-        chi2 = [self._pair_chi2(i, j) for a, i in enumerate(members) for j in members[a + 1:]]
-        self._group_noise.append(float(np.median(chi2)) / chi2_quantile(0.5, self.dof))
+        self._group_noise.append(self.group_factor(members))
         self.stats.revisit_noise = float(np.percentile(self._group_noise, 25))
         if not self._warned and len(self._group_noise) >= 5 and self.stats.revisit_noise > NOISE_WARNING * self._noise_scale \
                 and len(self._in_graph) < NOISE_TAKEN * len(self._links):
@@ -565,6 +564,12 @@ class ConsensusMode(RobustMode):
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
         group are near each other at both ends, so their cycles are short)."""
         return consistent_set(indices, lambda i, j: self._pair_chi2(i, j) <= self.single_bound * self._scale)
+
+    def group_factor(self, members: Sequence[int]) -> float:
+        """The variance factor loop closures' mutual cycles show: the median of their pairwise cycle
+        chi2 over the chi2 median (:meth:`_measure_noise`; benchmarks/revisit_noise.py)."""
+        chi2 = [self._pair_chi2(i, j) for a, i in enumerate(members) for j in members[a + 1:]]
+        return float(np.median(chi2)) / chi2_quantile(0.5, self.dof)
 
     def _pair_chi2(self, i: int, j: int) -> float:
         """The cycle chi2 of two loop closures (at the stated covariances), computed once."""
