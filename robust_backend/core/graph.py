@@ -187,6 +187,8 @@ class Backend:
         self._batch = False  # updates are fresh iSAM2s over every factor (a failed update's retry)
         self._cholesky_backoff = CHOLESKY_RETRY_UPDATES
         self._cholesky_retry_at = 0  # self.updates from which a QR iSAM2 is rebuilt by Cholesky again
+        self._cholesky_since = -CHOLESKY_RETRY_UPDATES - 1  # self.updates when a QR iSAM2 went back to Cholesky
+        self._retry_by_qr = False  # the batch retry under way rebuilds by QR (_attempt)
         self._relinearized_at = 0  # self.updates at the last final relinearization
         self._mode_unfinished = False  # a flush's finish rounds were cut short (flush)
         self.final_passes = 0  # full relinearisations the last flush ran (diagnostics)
@@ -548,7 +550,7 @@ class Backend:
         return True
 
     def _rebuild(self, factors: Dict[int, Any], estimate: gtsam.Values, lc_factor_indices: Dict[int, List[int]],
-                 cholesky_only: bool = False):
+                 cholesky_only: bool = False, qr_first: bool = False):
         """A fresh iSAM2 over ``factors`` (old slot -> factor, in slot order) started at ``estimate``
         (one batch relinearisation; by QR or damped where Gauss-Newton by Cholesky fails:
         passes.robust_fresh_isam, a warning then): (isam, its linearisation point, estimate, ``lc_factor_indices`` renumbered
@@ -565,7 +567,7 @@ class Backend:
                 raise SolverFault(f"the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
         else:
             isam, theta_ref, result, estimate, fallback = robust_fresh_isam(
-                graph, estimate, self.settings.relinearize_threshold, self.settings.relinearize_skip, self.dim)
+                graph, estimate, self.settings.relinearize_threshold, self.settings.relinearize_skip, self.dim, qr_first)
             if fallback:  # a recovered step (the same factors): a warning, not a fault
                 log.warning("batch step of %d factors: %s", graph.size(), fallback)
             if _factorization(isam) == "QR":
@@ -600,7 +602,7 @@ class Backend:
             self._cholesky_retry_at = self.updates + self._cholesky_backoff
             log.info("the iSAM2 stays QR for %d updates: %s", self._cholesky_backoff, _text(err))
             return
-        self._cholesky_backoff = CHOLESKY_RETRY_UPDATES
+        self._cholesky_since = self.updates
         self.isam, self._theta_ref, self._estimate, self._lc_factor_indices = rebuilt
         self._refresh_mode()
         self._poses = None
@@ -724,15 +726,25 @@ class Backend:
         information eigenvalues 4e8 and 44 at keyframes 91-100: incrementally, and in a batch step
         by Cholesky too; SC's and DCS's graphs with outliers there, often). A fault line when the
         batch retry was needed; raises the incremental error when it failed too."""
+        cholesky = _factorization(self.isam) == "CHOLESKY"
         try:
             return self._transaction(graph, values, selection, touched)
         except Exception as err:
             first = err
+        # Cholesky's indeterminate test fails incrementally where a batch Cholesky step passes (an
+        # odometry gap's unknown step: every later update of ais2klinik did): retry by QR and stay
+        # there; each such failure soon after going back to Cholesky doubles the stay
+        self._retry_by_qr = cholesky and "Indeterminate" in str(first)
+        if self._retry_by_qr:
+            soon = self.updates - self._cholesky_since <= self._cholesky_backoff
+            self._cholesky_backoff = self._cholesky_backoff * 2 if soon else CHOLESKY_RETRY_UPDATES
         try:
             changed = self._transaction(graph, values, selection, touched, batch=True)
         except Exception as err:
             log.debug("%s: the batch retry failed too: %s", what, _text(err))
             raise first
+        finally:
+            self._retry_by_qr = False
         self._fault(f"{what} failed incrementally, rolled back and solved in batch: {_text(first)}")
         return changed
 
@@ -777,7 +789,8 @@ class Backend:
         start = gtsam.Values(self._estimate)
         start.insert(values)
         self.isam, self._theta_ref, self._estimate, renumbered = self._rebuild(
-            factors, start, {**self._lc_factor_indices, -1: [base + i for i in range(graph.size())]})
+            factors, start, {**self._lc_factor_indices, -1: [base + i for i in range(graph.size())]},
+            qr_first=self._retry_by_qr)
         new_slots = renumbered.pop(-1)
         self._lc_factor_indices = renumbered
         return _NewFactors(new_slots)

@@ -66,7 +66,7 @@ def damped_solve(graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values) -> g
 
 
 def robust_fresh_isam(graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values, relinearize_threshold: float,
-                      relinearize_skip: int, dim: int):
+                      relinearize_skip: int, dim: int, qr_first: bool = False):
     """:func:`fresh_isam` (a batch Gauss-Newton step by Cholesky), and where that fails:
 
     * it raises (GTSAM calls the system indeterminate): the same step by QR. GTSAM's Cholesky also
@@ -78,6 +78,9 @@ def robust_fresh_isam(graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
     * that fails too, or the step's estimate is not sane (undamped Gauss-Newton overshooting):
       a damped solve (:func:`damped_solve`) from ``estimate`` and a fresh iSAM2 there, by Cholesky,
       else by QR.
+
+    ``qr_first``: the step by QR at once (the Backend's batch retry of an incremental update that
+    Cholesky called indeterminate: a Cholesky rebuild would pass and the next update fail again).
 
     (isam, its linearisation point, the update's result, the new estimate, None or a line saying
     which fallback was needed). Raises SolverFault when none gives a sane estimate."""
@@ -95,9 +98,12 @@ def robust_fresh_isam(graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values,
         failures.append(f"{label}: the estimate is not finite or beyond {MAX_ESTIMATE:g} m")
         return None, True
 
-    out, overshot = attempt(estimate, "CHOLESKY", "Gauss-Newton (Cholesky)")
-    if out is None and not overshot:
-        out, _ = attempt(estimate, "QR", "Gauss-Newton (QR)")
+    if qr_first:  # Cholesky just called this graph indeterminate in an incremental update
+        out, overshot = attempt(estimate, "QR", "Gauss-Newton (QR)")
+    else:
+        out, overshot = attempt(estimate, "CHOLESKY", "Gauss-Newton (Cholesky)")
+        if out is None and not overshot:
+            out, _ = attempt(estimate, "QR", "Gauss-Newton (QR)")
     if out is not None:
         return out
     try:
