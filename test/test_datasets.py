@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import json
 from pathlib import Path
 
 import gtsam
@@ -435,10 +436,11 @@ def test_edges_without_vertices_get_chained_initial(tmp_path: Path) -> None:
     assert ds.initial[2].x() == pytest.approx(1.0) and ds.initial[2].y() == pytest.approx(1.0)
 
 
-def test_evaluate_says_what_a_gap_in_the_odometry_left_out(tmp_path: Path, capsys) -> None:
-    """A graph file whose odometry has a gap (as SE-Sync's ais2klinik, 7289 -> 7290 missing): the
-    keyframes after it cannot join the chain; evaluate says how many edges were refused and how
-    many of the stream's keyframes the graph holds, instead of only a shorter path."""
+def test_evaluate_says_it_bridged_a_gap_in_the_odometry(tmp_path: Path, capsys) -> None:
+    """A graph file whose odometry has a gap (as SE-Sync's ais2klinik, 7289 -> 7290 missing): bridged
+    as the live node bridges it (core.gaps: a step the map does not know), so the keyframes after it
+    are in the graph, placed by the loop closure across it; evaluate says so (until session 21 they
+    were refused: "3 edges refused (future_keyframe 3)")."""
     from robust_backend.tools import evaluate
 
     info = "100 0 0 100 0 100"
@@ -447,6 +449,9 @@ def test_evaluate_says_what_a_gap_in_the_odometry_left_out(tmp_path: Path, capsy
     lines += [f"EDGE_SE2 0 5 5 0 0 {info}", f"EDGE_SE2 0 2 2 0 0 {info}"]
     graph = tmp_path / "gap.g2o"
     graph.write_text("\n".join(lines) + "\n")
-    assert evaluate.main(["--dataset", str(graph), "--mode", "gauss"]) == 0
+    out_json = tmp_path / "out.jsonl"
+    assert evaluate.main(["--dataset", str(graph), "--mode", "gauss", "--json", str(out_json)]) == 0
     err = capsys.readouterr().err
-    assert "evaluate: gap/gauss: 3 edges refused (future_keyframe 3); the graph holds 3 of the stream's 6 keyframes" in err, err
+    assert "evaluate: gap/gauss: 1 odometry gap(s) bridged by a step the map does not know (2->3)" in err, err
+    assert "refused" not in err, err
+    assert json.loads(out_json.read_text())["poses"] == 6

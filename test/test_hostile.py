@@ -242,7 +242,7 @@ def test_hostile_edges_through_the_live_intake(session, seed):
     assert live.queue_length() == 0
     counted = sum(v for k, v in live.backend.rejected.items() if k != "solver_error")
     assert counted == refusals
-    accepted = len(live.backend.arrivals) - len(live.gaps)  # a bridged gap adds an edge nobody sent
+    accepted = len(live.backend.arrivals) - 2 * len(live.gaps)  # a bridged gap adds two edges nobody sent (core.gaps)
     assert accepted + refusals == len(edges) + len(tail)
 
 

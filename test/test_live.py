@@ -317,10 +317,15 @@ def test_late_odometry_is_held_until_its_source_exists():
     assert live.held() == 0 and live.order == list(range(9)) and live.gaps == []
 
 
-def test_a_lost_odometry_message_is_bridged_and_every_later_keyframe_kept():
-    """A gap that never fills (a sample lost by DDS): after hold_timeout one warning, a weak bridging
-    factor from the chain's head, and the map goes on: every later keyframe and loop closure is in."""
-    live, clock = _live(settings=BackendSettings(update_every=3))
+@pytest.mark.parametrize("gap_sigma", [0.0, 1.0])
+def test_a_lost_odometry_message_is_bridged_and_every_later_keyframe_kept(gap_sigma):
+    """A gap that never fills (a sample lost by DDS): after hold_timeout one warning, a bridge from
+    the chain's head that says nothing (with gap_sigma, also the guess that the robot moved one
+    step, as a loop closure the mode decides), and the map goes on: every later keyframe and loop
+    closure is in."""
+    settings = BackendSettings(update_every=3)
+    clock = FakeClock()
+    live = LiveGraph(Backend(make_mode("gauss", 2), settings), LiveSettings(gap_sigma=gap_sigma), clock)
     odo = _odometry(12)
     for e in odo[:5]:
         live.offer(e, 0.0)
@@ -340,8 +345,15 @@ def test_a_lost_odometry_message_is_bridged_and_every_later_keyframe_kept():
         _drain(live, clock, log)
     assert log == [] and live.held() == 0 and live.queue_length() == 0
     poses = live.backend.poses()
-    assert sorted(poses) == list(range(13)) and live.backend.decisions[0].state.name == "ACCEPTED"
-    assert all(np.isfinite(p.x()) for p in poses.values())
+    assert sorted(poses) == list(range(13)) and all(np.isfinite(p.x()) for p in poses.values())
+    edges = [(lc.edge.source, lc.edge.target) for _, lc in sorted(live.backend.loop_closures.items())]
+    assert edges == ([(5, 6)] if gap_sigma else []) + [(11, 2)], edges
+    assert all(d.state.name == "ACCEPTED" for d in live.backend.decisions.values())
+    step = poses[5].between(poses[6])  # the loop closure 11 -> 2 fixes the unknown step: 1 m, as sent;
+    if gap_sigma:  # the guess (0 m, sd 1) pulls it back
+        assert 0.5 < step.x() < 0.95 and abs(step.y()) < 0.05, step
+    else:
+        assert abs(step.x() - 1.0) < 0.05 and abs(step.y()) < 0.05, step
 
 
 def test_a_dead_end_odometry_from_an_unknown_keyframe_is_refused_once_the_chain_goes_on():

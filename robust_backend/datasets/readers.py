@@ -21,8 +21,8 @@ with g2o's information order, which is wrong for both.
 
 Edges are passed through as the files have them, oddities included: cubicle repeats 3901
 ``i -> i+1`` edges (all ODOMETRY by ``classify``) and has 400 backward ``i+1 -> i`` edges
-(LOOP_CLOSURE); NewCollege has 9 self-loops ``1 -> 1`` (LOOP_CLOSURE, source == target) that
-a factor graph should skip.
+(LOOP_CLOSURE), which the robot stream makes one chain of (``stream.chain_edges``); NewCollege
+has 9 self-loops ``1 -> 1`` (LOOP_CLOSURE, source == target) that a factor graph should skip.
 """
 from __future__ import annotations
 

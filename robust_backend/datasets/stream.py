@@ -9,6 +9,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Dict, List
 
+import numpy as np
+
 from ..core.edges import Edge, EdgeKind
 from .base import Dataset, delivery_order
 
@@ -44,13 +46,41 @@ def keyframe_stamps(dataset: Dataset, rate_hz: float = DEFAULT_RATE_HZ) -> Dict[
     return {k: k / rate_hz for k in ids}
 
 
+def chain_edges(edges: List[Edge]) -> List[Edge]:
+    """``edges`` (file order kept, one for one) as a robot sends them: one odometry edge per
+    consecutive pair. A second ``i -> i+1`` edge is a loop closure (a second constraint between the
+    two keyframes, as SOURCES.md counts them); a backward ``i+1 -> i`` edge where the file has no
+    forward one is that step's odometry, inverted (its noise moved to the other end: information
+    Ad(z)^-T I Ad(z)^-1). Only SE-Sync's cubicle has either (3901 repeats, 400 backward steps): read
+    as the files have them, the chain stopped at keyframe 15 of its 5750."""
+    forward = {e.source for e in edges if e.kind is EdgeKind.ODOMETRY}
+    stepped: set = set()  # i whose step i -> i+1 has its odometry edge
+    out: List[Edge] = []
+    for e in edges:
+        if e.kind is EdgeKind.ODOMETRY:
+            kind = EdgeKind.LOOP_CLOSURE if e.source in stepped else EdgeKind.ODOMETRY
+            stepped.add(e.source)
+            out.append(e if kind is e.kind else dataclasses.replace(e, kind=kind))
+        elif e.source == e.target + 1 and e.target not in forward and e.target not in stepped:
+            stepped.add(e.target)
+            inverse_ad = np.linalg.inv(e.measurement.AdjointMap())
+            out.append(dataclasses.replace(e, source=e.target, target=e.source, measurement=e.measurement.inverse(),
+                                           information=inverse_ad.T @ e.information @ inverse_ad,
+                                           kind=EdgeKind.ODOMETRY))
+        else:
+            out.append(e)
+    return out
+
+
 def robot_stream(dataset: Dataset, rate_hz: float = DEFAULT_RATE_HZ) -> Stream:
-    """Order the edges as a live robot delivers them and stamp each at its newer keyframe."""
+    """Order the edges (:func:`chain_edges`) as a live robot delivers them and stamp each at its
+    newer keyframe."""
     stamps = keyframe_stamps(dataset, rate_hz)
     false_positions = set(dataset.false_loop_closures)
+    chained = chain_edges(dataset.edges)
     edges, false = [], []
-    for index in delivery_order(dataset.edges):
-        edge = dataset.edges[index]
+    for index in delivery_order(chained):
+        edge = chained[index]
         edges.append(dataclasses.replace(edge, stamp=stamps[edge.newer]))
         false.append(index in false_positions)
     return Stream(edges, false, stamps)

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Dict, List, Mapping, Optional, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
-from ..core.edges import EdgeKind, Pose
+from ..core.edges import Edge, EdgeKind, Pose
+from ..core.gaps import GAP_SIGMA, bridge_gap
 from ..core.graph import Backend, BackendSettings
 from ..robust import RobustMode, State, make_mode
 from ..datasets.stream import Stream
@@ -56,28 +57,34 @@ class TrialOutput:
     accepted: Dict[int, bool]  # per stream loop-closure ordinal (one the backend refused: False)
     update_seconds: List[float] = field(default_factory=list)  # each iSAM2 update's time, in order
     index_of: Dict[int, int] = field(default_factory=dict)  # stream loop-closure ordinal -> backend index
+    gaps: List[Tuple[int, int]] = field(default_factory=list)  # odometry gaps bridged (chain head, keyframe)
 
 
 def refusals(out: TrialOutput, stream: Stream) -> Optional[str]:
     """One line on the edges of ``stream`` the backend refused, by reason, and how many of the
-    stream's keyframes the graph holds; None when it took every edge. A dataset whose odometry has
-    a gap (SE-Sync's ais2klinik: no edge 7289 -> 7290) leaves everything after it out of the graph:
-    the table alone would only show fewer poses."""
-    if not out.backend.rejected:
-        return None
-    reasons = ", ".join(f"{reason} {count}" for reason, count in out.backend.rejected.most_common())
-    keyframes = {k for e in stream.edges for k in (e.source, e.target)}
-    return (f"{sum(out.backend.rejected.values())} edges refused ({reasons}); the graph holds "
-            f"{len(out.poses)} of the stream's {len(keyframes)} keyframes")
+    stream's keyframes the graph holds, and on the odometry gaps bridged; None when it took every
+    edge as sent. A dataset whose odometry has a gap (SE-Sync's ais2klinik: no edge 7289 -> 7290)
+    is bridged as the live node bridges it (core.gaps); the table alone would not show it."""
+    parts = []
+    if out.gaps:
+        parts.append(f"{len(out.gaps)} odometry gap(s) bridged by a step the map does not know ("
+                     + ", ".join(f"{a}->{b}" for a, b in out.gaps[:5]) + (", ..." if len(out.gaps) > 5 else "") + ")")
+    if out.backend.rejected:
+        reasons = ", ".join(f"{reason} {count}" for reason, count in out.backend.rejected.most_common())
+        keyframes = {k for e in stream.edges for k in (e.source, e.target)}
+        parts.append(f"{sum(out.backend.rejected.values())} edges refused ({reasons}); the graph holds "
+                     f"{len(out.poses)} of the stream's {len(keyframes)} keyframes")
+    return "; ".join(parts) or None
 
 
 def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSettings,
                params: Mapping[str, Any] | None = None,
                ground_truth: Optional[Mapping[int, Pose]] = None, align: bool = False,
                label: Optional[Dict[str, Any]] = None,
-               progress: Optional[Callable[[int, int], None]] = None) -> TrialOutput:
+               progress: Optional[Callable[[int, int], None]] = None, gap_sigma: float = GAP_SIGMA) -> TrialOutput:
     """Feed ``stream`` through a Backend in ``mode`` (a name, or a mode built by the caller, e.g. one
-    a benchmark instruments) and score the final estimate."""
+    a benchmark instruments) and score the final estimate. An odometry gap is bridged as the live
+    node bridges it (core.gaps, ``gap_sigma``)."""
     robust = mode if isinstance(mode, RobustMode) else make_mode(mode, settings.dim, params)
     name = robust.name
     backend = Backend(robust, settings)
@@ -86,11 +93,9 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
     total = len(stream.edges)
     index_of: Dict[int, int] = {}  # stream loop-closure ordinal -> the backend's loop-closure index
     ordinal = 0
+    gaps: List[Tuple[int, int]] = []
     for n, edge in enumerate(stream.edges):
-        try:
-            index = backend.submit(edge)
-        except Exception:  # counted by the backend; a bad edge in a dataset must not stop a trial
-            index = None
+        index = _submit(backend, edge, gap_sigma, gaps)
         if edge.kind is EdgeKind.LOOP_CLOSURE:
             if index is not None:
                 index_of[ordinal] = index
@@ -136,4 +141,23 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
         final_passes=backend.final_passes, ate_mean_m=ate_mean,
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
     return TrialOutput(result, poses, backend, {k: k in accepted for k in weights}, [r.seconds for r in reports],
-                       index_of)
+                       index_of, gaps)
+
+
+def _submit(backend: Backend, edge: Edge, gap_sigma: float, gaps: List[Tuple[int, int]]) -> Optional[int]:
+    """Submit one stream edge; its loop-closure index (None: refused, counted by the backend; a bad
+    edge in a dataset must not stop a trial). Odometry from a keyframe newer than every one made is a
+    gap: the stream is in delivery order, so no later edge will join it; bridged first (core.gaps),
+    as the live node does once it has waited for the missing message."""
+    known = backend.keyframe_ordinal
+    if edge.kind is EdgeKind.ODOMETRY and known and edge.source not in known and edge.source > max(known):
+        head = backend.newest_keyframe
+        try:
+            if bridge_gap(backend, edge, gap_sigma) is not None:
+                gaps.append((head, edge.source))
+        except Exception:  # the bridge refused (counted): the edge is refused below
+            pass
+    try:
+        return backend.submit(edge)
+    except Exception:
+        return None

@@ -27,8 +27,9 @@ run of the same stream:
   and submitted once its source exists. When it has waited ``hold_timeout`` (update time not
   counted): if the chain went on meanwhile it was a dead end and is refused; if the chain stalled
   behind it (held odometry continuing from it, nothing after the head) the missing message is taken
-  as lost: one ``odometry_gap`` warning, a weak bridging factor (``gap_sigma``) from the chain's head
-  to it, and the map continues;
+  as lost: one ``odometry_gap`` warning, a bridge from the chain's head to it (core.gaps: odometry
+  that says nothing; with ``gap_sigma`` also the guess that the robot moved one step, as a loop
+  closure the mode decides), and the map continues;
 * at most ``max_held`` edges are held; beyond it the oldest is refused as ``hold_overflow``.
 
 Pure Python and single-threaded: the node calls it from one worker thread, tests with a fake clock.
@@ -41,7 +42,8 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from ..core.edges import Edge, EdgeKind, identity, tangent_dim
+from ..core.edges import Edge, EdgeKind
+from ..core.gaps import GAP_SIGMA, bridge_gap
 from ..core.graph import Backend, EdgeRejected, UpdateReport
 
 
@@ -51,7 +53,7 @@ class LiveSettings:
     flush_timeout: float = 1.0  # s
     hold_timeout: float = 10.0  # s, not counting time spent in updates
     max_held: int = 100000  # edges held at most (loop closures and odometry); beyond: hold_overflow
-    gap_sigma: float = 1.0  # m and rad; sigma of the identity factor bridging a lost odometry message
+    gap_sigma: float = GAP_SIGMA  # m and rad; the lost-message guess across an odometry gap (core.gaps)
     odometry_stamp_jump: float = 60.0  # s; odometry stamped further after its source waits (a dead end?)
 
 
@@ -277,21 +279,25 @@ class LiveGraph:
         return [refusal]
 
     def _bridge(self, edge: Edge) -> Optional[Edge]:
-        """Join the chain's head to ``edge``'s source with a weak identity factor (a lost odometry
-        message) and return it; None when that is not plausible (no chain yet, stamped before the head)."""
+        """Join the chain's head to ``edge``'s source across the gap (core.gaps: an odometry edge that
+        says nothing, and with ``gap_sigma`` the lost-message guess as a loop closure the mode
+        decides); the odometry edge, or None when a gap is not plausible (no chain yet, stamped before
+        the head)."""
         head = self.backend.newest_keyframe
-        if head is None or edge.stamp < self.backend.keyframe_stamp.get(head, 0.0):
+        try:
+            bridge = bridge_gap(self.backend, edge, self.settings.gap_sigma)
+        except EdgeRejected:
             return None
-        dof = tangent_dim(self.backend.dim)
-        bridge = Edge(head, edge.source, identity(self.backend.dim), np.eye(dof) / self.settings.gap_sigma ** 2,
-                      EdgeKind.ODOMETRY, edge.stamp)
-        if self._submit(bridge) is not None:
+        if bridge is None:
             return None
         self.gaps.append((head, edge.source))
+        guess = (f"; the guess that it moved one step (gap_sigma {self.settings.gap_sigma:g}) is a loop closure "
+                 f"for the mode" if bridge[1] is not None else "")
         self._gap_notes.append(f"odometry gap: nothing joins keyframe {head} (the chain's head) to keyframe "
-                               f"{edge.source}, which odometry continues from; a message was lost. Bridged with a "
-                               f"weak identity factor (gap_sigma {self.settings.gap_sigma:g}) [odometry_gap]")
-        return bridge
+                               f"{edge.source}, which odometry continues from (a lost message, or the robot "
+                               f"moved unseen). Bridged by a step the map does not know, placed by loop closures "
+                               f"across it{guess} [odometry_gap]")
+        return bridge[0]
 
     # ------------------------------------------------------------ policy
     def group_of_ordinal(self, ordinal: int) -> int:

@@ -23,6 +23,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
    set take the innovation test again against the final map, and go in where it is tight.
+7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
+   that no accepted one crosses yet form one group, open until a set of it goes in; their cycles
+   go along the map's paths on either side.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -91,6 +94,9 @@ GROUP_EXTENT = 5
 #: A group's newest this many pending loop closures are searched for a consistent set (pairs grow
 #: as its square; one revisit's run is shorter).
 MAX_GROUP = 40
+#: An odometry step whose translation sd exceeds this (m) is unknown: the bridge of an odometry gap
+#: (core.gaps.UNKNOWN_SIGMA, 1000 m); loop closures across it form one group (_add).
+UNKNOWN_STEP_SD = 100.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
 KNOWN_REDUNDANCY = 30
@@ -141,6 +147,7 @@ class Group:
     spans: List[int] = field(default_factory=list)  # [lo, hi] of its members' newer - older (set by take)
     searched: List[int] = field(default_factory=list)  # the pending members ``best`` was found among
     revisited: int = -1  # the accepted set's version it was last revisited at (_revisit)
+    gap: Optional[int] = None  # the ordinal of the unknown odometry step its members cross (_add)
 
     def near(self, older: int, newer: int, window: int) -> bool:
         """Both ends within ``window`` keyframes of the group's, its span (newer - older) within
@@ -227,6 +234,8 @@ class ConsensusMode(RobustMode):
         self._step_lengths: List[float] = []  # translation of odometry step k -> k + 1, in order
         self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
+        self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
+        self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -309,10 +318,14 @@ class ConsensusMode(RobustMode):
                               and self._links[index].target > limit)
 
     def _sync(self, view: GraphView) -> None:
-        """Take the odometry the graph folded since the last call."""
+        """Take the odometry the graph folded since the last call; note the unknown steps."""
         for edge in view.odometry[self._synced:]:
             self.chain.add_odometry(edge)
             self._synced += 1
+            step = self.chain.ordinal.get(edge.target)
+            if step is not None and step == self.chain.newest() and \
+                    float(np.linalg.eigvalsh(np.asarray(edge.information, dtype=float)).min()) * UNKNOWN_STEP_SD ** 2 < 1.0:
+                self._unknown_steps.append(step)
 
     def _register(self, estimate: gtsam.Values) -> None:
         """Loop closures whose keyframes are folded: into the residuals and a group."""
@@ -335,13 +348,36 @@ class ConsensusMode(RobustMode):
         self._pending[lc.index] = None
         older, newer = min(a, b), max(a, b)
         window = self.config["consensus.window"]
-        group = next((g for g in reversed(self._open) if g.near(older, newer, window)), None)
+        group = self._gap_group(older, newer)
+        if group is None:
+            group = next((g for g in reversed(self._open) if g.gap is None and g.near(older, newer, window)), None)
         if group is None:
             group = Group(len(self._groups), [], [older, older], [newer, newer])
             self._groups.append(group)
             self._open.append(group)
         group.take(older, newer, lc.index)
         self._group_of[lc.index] = group
+
+    def _gap_group(self, older: int, newer: int) -> Optional[Group]:
+        """The group of the loop closures across an unknown odometry step between ``older`` and
+        ``newer`` that no accepted loop closure crosses yet (None: none). They all measure the same
+        unknown, where the robot went in the gap, so any two of them are a cycle through the
+        odometry on either side; one by one each would meet a map that knows nothing there (a
+        robot carried 15 m: its 37 loop closures across the gap, scattered, each alone in its group,
+        were all rejected)."""
+        for step in self._unknown_steps:
+            if not older < step <= newer:
+                continue
+            group = self._gap_groups.get(step)
+            if group is not None and group.accepted:
+                continue  # the map knows the step now: grouped as any other
+            if group is None:
+                group = Group(len(self._groups), [], [older, older], [newer, newer], gap=step)
+                self._gap_groups[step] = group
+                self._groups.append(group)
+                self._open.append(group)
+            return group
+        return None
 
     # ------------------------------------------------------------------ agree
     def _agree(self, estimate: gtsam.Values, final: bool) -> List[int]:
@@ -400,7 +436,7 @@ class ConsensusMode(RobustMode):
         still, closed = [], []
         waits = self._waits(everything)
         for g in self._open:
-            if not everything and (newest <= g.newer[1] + window
+            if not everything and (newest <= g.newer[1] + window or (g.gap is not None and not g.accepted)
                                    or any(self._state.get(i) is State.PENDING and waits(i) for i in g.members)):
                 still.append(g)
                 continue
@@ -517,7 +553,7 @@ class ConsensusMode(RobustMode):
             if len(pending) < max(support, 2 * g.tried):
                 continue
             if g.best is None or g.searched != pending:
-                g.best, g.searched = self._consistent(pending), pending
+                g.best, g.searched = self._consistent(pending, g.gap is not None), pending
             if len(g.best) < max(support, 2 * g.tried):
                 continue
             g.tried = len(g.best)
@@ -560,10 +596,23 @@ class ConsensusMode(RobustMode):
             return passed  # one group per round: the next sees the map with it
         return []
 
-    def _consistent(self, indices: List[int]) -> List[int]:
+    def _consistent(self, indices: List[int], gap: bool = False) -> List[int]:
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
-        group are near each other at both ends, so their cycles are short)."""
-        return consistent_set(indices, lambda i, j: self._pair_chi2(i, j) <= self.single_bound * self._scale)
+        group are near each other at both ends, so their cycles are short). ``gap``: loop closures
+        across an unknown step, whose ends lie anywhere on either side: their cycles go along the
+        map's least uncertain paths (through odometry alone, hundreds of steps, random outliers
+        passed: 2 of 100 went in on the grid world of test_gaps)."""
+        pair = self._gap_pair_chi2 if gap else self._pair_chi2
+        return consistent_set(indices, lambda i, j: pair(i, j) <= self.single_bound * self._scale)
+
+    def _gap_pair_chi2(self, i: int, j: int) -> float:
+        """The cycle chi2 of two loop closures across a gap, each side along the map's path."""
+        c1, c2 = self._links[i], self._links[j]
+        start, start_cov, _ = self.paths.relative(c2.source, c1.source)
+        end, end_cov, _ = self.paths.relative(c1.target, c2.target)
+        path = compose(compose((start, start_cov), (c1.measurement, c1.covariance)), (end, end_cov))
+        error = logmap(c2.measurement.between(path[0]))
+        return float(error @ np.linalg.solve(path[1] + c2.covariance, error))
 
     def group_factor(self, members: Sequence[int]) -> float:
         """The variance factor loop closures' mutual cycles show: the median of their pairwise cycle
