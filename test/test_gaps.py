@@ -53,17 +53,22 @@ def test_a_robot_carried_unseen_is_placed_by_the_loop_closures_across_the_gap(mo
     assert not [lc for lc in out.backend.loop_closures.values() if (lc.edge.source, lc.edge.target) == (HEAD, NEXT)]
 
 
-def test_the_lost_message_guess_is_a_loop_closure_the_mode_decides():
+@pytest.mark.parametrize("mode, decided", [("gauss", "ACCEPTED"), ("consensus", "REJECTED")])
+def test_the_lost_message_guess_is_a_loop_closure_the_mode_decides(mode, decided, whole_world_rmse):
     """gap_sigma > 0: the guess that the robot moved one step goes in as a loop closure (identity,
-    that sigma), decided by the mode and not scored as one of the stream's."""
+    that sigma), decided by the mode and not scored as one of the stream's: gauss takes everything,
+    consensus rejects it where the loop closures across the gap say the robot was carried (taken
+    by its agree test, it rejected them instead: 23.0 m)."""
     _, carried = _carried_grid()
     stream = robot_stream(carried)
-    out = run_stream(stream, "gauss", BackendSettings(dim=2), {}, ground_truth=carried.ground_truth, gap_sigma=1.0)
+    out = run_stream(stream, mode, BackendSettings(dim=2), {}, ground_truth=carried.ground_truth, gap_sigma=1.0)
     guess = [i for i, lc in out.backend.loop_closures.items() if (lc.edge.source, lc.edge.target) == (HEAD, NEXT)]
-    assert len(guess) == 1 and out.backend.decisions[guess[0]].state.name == "ACCEPTED"
+    assert len(guess) == 1 and out.backend.decisions[guess[0]].state.name == decided
     assert out.backend.loop_closures[guess[0]].edge.information[0, 0] == pytest.approx(1.0)
     lcs = sum(e.kind is EdgeKind.LOOP_CLOSURE for e in stream.edges)
     assert out.result.loop_closures == lcs  # scored over the stream's own
+    if mode == "consensus":
+        assert out.result.rmse_m < 1.05 * whole_world_rmse, out.result.rmse_m
 
 
 def _backward(edge):
@@ -123,3 +128,20 @@ def test_loop_closures_scattered_across_a_gap_are_one_group():
                      ground_truth=floating.ground_truth)
     assert out.gaps == [(HEAD, NEXT)] and out.result.false_accepted == 0
     assert out.result.rmse_m < 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
+
+
+@pytest.mark.parametrize("gap_sigma", [0.0, 1.0])
+def test_a_lost_message_where_the_map_is_loose_takes_no_outlier(gap_sigma):
+    """The synthetic ring (one loop, closed at its end) with one odometry message lost + 100 random
+    outliers: across the gap the map cannot tell (its paths are metres loose), so consensus takes
+    none of them there (along loose paths one passed, 29.6 m against 27.7); the one-step guess,
+    where it is on, cannot be told either and is rejected."""
+    world = synthetic.generate("synthetic_ring")
+    lost = dataclasses.replace(world, edges=[e for e in world.edges if not (e.kind is EdgeKind.ODOMETRY and e.source == 60)])
+    clean = run_stream(robot_stream(lost), "consensus", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+    stream = robot_stream(inject(lost, 100, "random", seed=1))
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {}, ground_truth=world.ground_truth, gap_sigma=gap_sigma)
+    assert out.gaps == [(60, 61)] and out.result.false_accepted == 0
+    assert out.result.rmse_m < 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
+    guess = [i for i, lc in out.backend.loop_closures.items() if (lc.edge.source, lc.edge.target) == (60, 61)]
+    assert [out.backend.decisions[i].state.name for i in guess] == (["REJECTED"] if gap_sigma else [])

@@ -23,9 +23,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
    set take the innovation test again against the final map, and go in where it is tight.
-7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
-   that no accepted one crosses yet form one group, open until a set of it goes in; their cycles
-   go along the map's paths on either side.
+7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps,
+   and its one-step guess) that no accepted one crosses yet form one group, open until a set of it
+   goes in, and decided only by it; their cycles go along the map's paths on either side.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -309,13 +309,14 @@ class ConsensusMode(RobustMode):
         are not decided, alone or in a set, for at most WAIT_WINDOWS windows (their groups stay
         open meanwhile): at the stated noise a local outlier fits (Sphere2500 + 1000 local seed 1:
         11 went in, 4.41 m; local groups seed 3: 10, 2.36 m). Bounded: where every loop is short
-        (Sphere400's span 20) the noise would never be known (43 of 380 taken)."""
+        (Sphere400's span 20) the noise would never be known (43 of 380 taken). A loop closure across
+        an open gap does not wait: its group decides it (the one-step guess is a short loop)."""
         if final or self._scale_known():
             return lambda index: False
         reach = self.reach
         limit = self.chain.newest() - WAIT_WINDOWS * self.config["consensus.window"]
         return lambda index: (self._links[index].target - self._links[index].source <= reach
-                              and self._links[index].target > limit)
+                              and self._links[index].target > limit and not self._across_open_gap(index))
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call; note the unknown steps."""
@@ -357,6 +358,14 @@ class ConsensusMode(RobustMode):
             self._open.append(group)
         group.take(older, newer, lc.index)
         self._group_of[lc.index] = group
+
+    def _across_open_gap(self, index: int) -> bool:
+        """Whether a loop closure is of a gap's group no set of which went in yet: only that group
+        decides it, not agree or singles (the estimate across an unknown step is whatever the
+        odometry's guess put there: agree took the one-step guess of core.gaps at once, and then
+        rejected every loop closure across the gap that contradicted it: ais2klinik x1.4e6)."""
+        group = self._group_of.get(index)
+        return group is not None and group.gap is not None and not group.accepted
 
     def _gap_group(self, older: int, newer: int) -> Optional[Group]:
         """The group of the loop closures across an unknown odometry step between ``older`` and
@@ -402,7 +411,7 @@ class ConsensusMode(RobustMode):
         agreed = []
         for index, x in zip(candidates, chi2):
             link = self._links[index]
-            if waits(index):
+            if waits(index) or self._across_open_gap(index):
                 continue
             if x <= self.agree_bound * self._scale:
                 agreed.append(index)
@@ -606,10 +615,14 @@ class ConsensusMode(RobustMode):
         return consistent_set(indices, lambda i, j: pair(i, j) <= self.single_bound * self._scale)
 
     def _gap_pair_chi2(self, i: int, j: int) -> float:
-        """The cycle chi2 of two loop closures across a gap, each side along the map's path."""
+        """The cycle chi2 of two loop closures across a gap, each side along the map's path; inf
+        where either path is loose (the map cannot tell: a random outlier passed along 7-8 m paths
+        of the synthetic ring + 100 with a message lost, and the gap group took it, 29.6 m)."""
         c1, c2 = self._links[i], self._links[j]
         start, start_cov, _ = self.paths.relative(c2.source, c1.source)
         end, end_cov, _ = self.paths.relative(c1.target, c2.target)
+        if self._loose(start_cov) or self._loose(end_cov):
+            return math.inf
         path = compose(compose((start, start_cov), (c1.measurement, c1.covariance)), (end, end_cov))
         error = logmap(c2.measurement.between(path[0]))
         return float(error @ np.linalg.solve(path[1] + c2.covariance, error))
@@ -675,7 +688,7 @@ class ConsensusMode(RobustMode):
         loop closure alone closing a long loop (Manhattan 327 -> 2907) that random, local and
         group outliers, metres off, never come near."""
         waits = self._waits(final)
-        todo = [i for i in self._pending if i not in self._single_tested and not waits(i)]
+        todo = [i for i in self._pending if i not in self._single_tested and not waits(i) and not self._across_open_gap(i)]
         if not todo:
             return []
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
