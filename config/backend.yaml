@@ -24,7 +24,7 @@
     hold_timeout: 10.0
     # [ro] edges held at most while they wait for a keyframe (loop closures and odometry from a keyframe not created yet); beyond it the oldest is refused as hold_overflow; [1, 100000000]
     max_held: 100000
-    # [ro] m and rad; when odometry stays stalled behind a lost message for hold_timeout, the chain's head is joined to where odometry goes on by a step the map does not know (one odometry_gap warning; loop closures across it place what follows). Above 0: also the guess that the robot moved one step there, as a loop closure of this sigma the robust mode decides (consensus takes it and then rejects loop closures that contradict it); [0.0, 1000000.0]
+    # [ro] m and rad; when odometry stays stalled behind a lost message for hold_timeout, the chain's head is joined to where odometry goes on by a step the map does not know (one odometry_gap warning; loop closures across it place what follows). Above 0: also the guess that the robot moved one step there, as a loop closure of this sigma the robust mode decides (gauss takes it even where the robot was carried); [0.0, 1000000.0]
     gap_sigma: 0.0
     # [ro] s; odometry from the chain's head stamped further after it waits hold_timeout before it goes in (it may be a dead end: refused as not_chain if the chain goes on without it); [0.0, 1000000000.0]
     odometry_stamp_jump: 60.0

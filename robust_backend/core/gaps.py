@@ -8,14 +8,14 @@ it and see an unknown step there; loop closures across the gap place what follow
 (``gap_sigma`` > 0) the guess that the robot moved about one step goes in as well, as a *loop
 closure* the mode decides.
 
-Measured (docs/front_end.md, "Odometry gaps"): one odometry edge of 1 m (the bridge until session
+Measured (docs/reliability.md, "Odometry gaps"): one odometry edge of 1 m (the bridge until session
 21) held ais2klinik's second half 253 m from where its 306 loop closures across the gap put it;
 consensus rejected them and its map ended 960 m from the optimum (x4e5 of its objective; with the
-step unknown x192, as without the gap's 44 lone closings). The guess as a loop closure does not
-save it: consensus's agree test takes it at once (the estimate across an unknown step is the
-guess itself), and then rejects the loop closures that contradict it; hence off by default. Where
-the next loop closure is far (a ring closed only at its end) the guess is what shapes the map
-between: keep it on there.
+step unknown x218, its lone closings elsewhere). consensus decides the loop closures across an
+unknown step, the guess among them, as one group (robust.consensus); gauss takes the guess
+everywhere, which is why it is off by default: where the next loop closure is far (a ring closed
+only at its end) it is what shapes the map between, and where the robot was carried it holds the
+map against its loop closures.
 """
 from __future__ import annotations
 

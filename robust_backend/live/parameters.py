@@ -114,7 +114,7 @@ def node_parameters() -> List[ParamSpec]:
                   "hold_timeout, the chain's head is joined to where odometry goes on by a step the map does not know "
                   "(one odometry_gap warning; loop closures across it place what follows). Above 0: also the guess "
                   "that the robot moved one step there, as a loop closure of this sigma the robust mode decides "
-                  "(consensus takes it and then rejects loop closures that contradict it)", 0.0, 1e6, read_only=True),
+                  "(gauss takes it even where the robot was carried)", 0.0, 1e6, read_only=True),
         ParamSpec("odometry_stamp_jump", 60.0, "s; odometry from the chain's head stamped further after it waits "
                   "hold_timeout before it goes in (it may be a dead end: refused as not_chain if the chain goes on "
                   "without it)", 0.0, 1e9, read_only=True),
