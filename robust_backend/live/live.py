@@ -40,8 +40,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
-import numpy as np
-
 from ..core.edges import Edge, EdgeKind
 from ..core.gaps import GAP_SIGMA, bridge_gap
 from ..core.graph import Backend, EdgeRejected, UpdateReport

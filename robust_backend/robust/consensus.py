@@ -370,8 +370,8 @@ class ConsensusMode(RobustMode):
     def _gap_group(self, older: int, newer: int) -> Optional[Group]:
         """The group of the loop closures across an unknown odometry step between ``older`` and
         ``newer`` that no accepted loop closure crosses yet (None: none). They all measure the same
-        unknown, where the robot went in the gap, so any two of them are a cycle through the
-        odometry on either side; one by one each would meet a map that knows nothing there (a
+        unknown, where the robot went in the gap, so any two of them close a cycle along the map
+        on either side (_gap_pair_chi2); one by one each would meet a map that knows nothing there (a
         robot carried 15 m: its 37 loop closures across the gap, scattered, each alone in its group,
         were all rejected)."""
         for step in self._unknown_steps:
