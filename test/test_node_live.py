@@ -301,6 +301,36 @@ def test_a_lost_odometry_message_does_not_end_the_map(tmp_path):
     assert run.returncode == 0 and "ERROR" not in run.log
 
 
+def test_a_robot_carried_unseen_is_placed_by_its_loop_closures_live(tmp_path):
+    """The grid world with keyframes 151-169 never sent (the robot carried 15 m, odometry going on
+    from keyframe 170) + 100 random outliers, into the node in consensus: after hold_timeout one
+    odometry_gap warning, a step the map does not know, and the loop closures across the gap place
+    the rest: the live RMSE is the offline one's (run_stream bridges the same way) and within 5 % of
+    the whole world's, no outlier taken (until session 21 a 1 m bridge held the rest at the old
+    head: offline 23 m)."""
+    from test_gaps import HEAD, NEXT, _carried_grid
+    from robust_backend.core.edges import EdgeKind
+    from robust_backend.datasets.outliers import inject
+
+    world, carried = _carried_grid()
+    stream = as_received(robot_stream(inject(carried, 100, "random", seed=1)))
+    offline = run_stream(stream, "consensus", BackendSettings(), {}, ground_truth=carried.ground_truth)
+    whole = run_stream(robot_stream(world), "gauss", BackendSettings(), {}, ground_truth=world.ground_truth)
+    known = set(carried.ground_truth)  # an outlier naming an unseen keyframe is refused (unknown_keyframe)
+    n_lc = sum(e.kind is EdgeKind.LOOP_CLOSURE and e.source in known and e.target in known for e in stream.edges)
+    run = H.run_live(stream, "consensus", tmp_path, params={"hold_timeout": 2.0}, timeout=120.0, n_lc=n_lc)
+    assert run.finished, run.log[-3000:]
+    assert run.recording.diagnostics["odometry_gaps"] == "1"
+    gap = [line for line in run.log.splitlines() if "odometry_gap" in line]
+    assert len(gap) == 1 and f"keyframe {HEAD}" in gap[0] and f"keyframe {NEXT}" in gap[0], gap
+    live_poses = H.final_poses(run.recording, run.order)
+    live_rmse = position_rmse(live_poses, carried.ground_truth)
+    assert offline.gaps == [(HEAD, NEXT)] and offline.result.false_accepted == 0
+    assert live_rmse == pytest.approx(offline.result.rmse_m, rel=0.05)
+    assert live_rmse < 1.05 * whole.result.rmse_m, (live_rmse, whole.result.rmse_m)
+    assert run.returncode == 0 and "Traceback" not in run.log
+
+
 def test_a_modes_warning_reaches_the_node_log(tmp_path):
     """consensus fed a world whose covariances are stated 4000x too small (test_consensus's): its
     one "covariances look too small" warning comes out as the node's own WARN line (rclpy, so
