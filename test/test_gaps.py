@@ -145,3 +145,20 @@ def test_a_lost_message_where_the_map_is_loose_takes_no_outlier(gap_sigma):
     assert out.result.rmse_m < 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
     guess = [i for i, lc in out.backend.loop_closures.items() if (lc.edge.source, lc.edge.target) == (60, 61)]
     assert [out.backend.decisions[i].state.name for i in guess] == (["REJECTED"] if gap_sigma else [])
+
+
+def test_a_step_weak_in_one_direction_is_not_a_gap():
+    """Only a step unknown in every direction opens a gap group: cubicle's odometry has 392 steps
+    with one eigenvalue near 1e-9 that are ordinary odometry (an eigenvalue rule took them all)."""
+    world = synthetic.generate("synthetic_ring")
+    steps = {e.source: i for i, e in enumerate(world.edges) if e.kind is EdgeKind.ODOMETRY}
+    edges = list(world.edges)
+    information = np.array(edges[steps[60]].information, dtype=float)
+    information[2, 2] = 1e-9  # heading unknown on this step, position known
+    edges[steps[60]] = dataclasses.replace(edges[steps[60]], information=information)
+    out = run_stream(robot_stream(dataclasses.replace(world, edges=edges)), "consensus", BackendSettings(dim=2), {},
+                     ground_truth=world.ground_truth)
+    assert out.gaps == [] and out.backend.mode._gap_groups == {}
+    _, carried = _carried_grid()
+    out = run_stream(robot_stream(carried), "consensus", BackendSettings(dim=2), {}, ground_truth=carried.ground_truth)
+    assert list(out.backend.mode._gap_groups) == [out.backend.keyframe_ordinal[NEXT]]

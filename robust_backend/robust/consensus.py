@@ -94,8 +94,8 @@ GROUP_EXTENT = 5
 #: A group's newest this many pending loop closures are searched for a consistent set (pairs grow
 #: as its square; one revisit's run is shorter).
 MAX_GROUP = 40
-#: An odometry step whose translation sd exceeds this (m) is unknown: the bridge of an odometry gap
-#: (core.gaps.UNKNOWN_SIGMA, 1000 m); loop closures across it form one group (_add).
+#: An odometry step whose sd exceeds this (m and rad) in every direction is unknown: the bridge of an
+#: odometry gap (core.gaps.UNKNOWN_SIGMA, 1000 m); loop closures across it form one group (_add).
 UNKNOWN_STEP_SD = 100.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
@@ -323,9 +323,11 @@ class ConsensusMode(RobustMode):
         for edge in view.odometry[self._synced:]:
             self.chain.add_odometry(edge)
             self._synced += 1
+            # unknown in every direction (its information's trace): cubicle's odometry has 392 steps
+            # with one direction near null (eigenvalue 1e-9), which are not gaps
             step = self.chain.ordinal.get(edge.target)
             if step is not None and step == self.chain.newest() and \
-                    float(np.linalg.eigvalsh(np.asarray(edge.information, dtype=float)).min()) * UNKNOWN_STEP_SD ** 2 < 1.0:
+                    float(np.trace(np.asarray(edge.information, dtype=float))) * UNKNOWN_STEP_SD ** 2 < 1.0:
                 self._unknown_steps.append(step)
 
     def _register(self, estimate: gtsam.Values) -> None:
