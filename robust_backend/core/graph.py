@@ -247,8 +247,13 @@ class Backend:
         self.arrivals.append(edge)
         return index
 
+    def is_future(self, keyframe: int) -> bool:
+        """``keyframe`` is not in the graph and newer (by id) than every one that is."""
+        return self.newest_keyframe is not None and keyframe not in self.keyframe_ordinal \
+            and keyframe > max(self.keyframe_ordinal)
+
     def _unknown(self, keyframe: int) -> EdgeRejected:
-        if self.newest_keyframe is not None and keyframe > max(self.keyframe_ordinal):
+        if self.is_future(keyframe):
             return EdgeRejected("future_keyframe", f"keyframe {keyframe} does not exist yet")
         return EdgeRejected("unknown_keyframe", f"keyframe {keyframe} is unknown")
 

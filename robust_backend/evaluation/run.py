@@ -149,8 +149,7 @@ def _submit(backend: Backend, edge: Edge, gap_sigma: float, gaps: List[Tuple[int
     edge in a dataset must not stop a trial). Odometry from a keyframe newer than every one made is a
     gap: the stream is in delivery order, so no later edge will join it; bridged first (core.gaps),
     as the live node does once it has waited for the missing message."""
-    known = backend.keyframe_ordinal
-    if edge.kind is EdgeKind.ODOMETRY and known and edge.source not in known and edge.source > max(known):
+    if edge.kind is EdgeKind.ODOMETRY and backend.is_future(edge.source):
         head = backend.newest_keyframe
         try:
             if bridge_gap(backend, edge, gap_sigma) is not None:
