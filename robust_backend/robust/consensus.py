@@ -23,9 +23,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
    set take the innovation test again against the final map, and go in where it is tight.
-7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps,
-   and its one-step guess) that no accepted one crosses yet form one group, open until a set of it
-   goes in, and decided only by it; their cycles go along the map's paths on either side.
+7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
+   that no accepted one crosses yet form one group, open until a set of it goes in (the one-step
+   guess is decided only by it); their cycles go along the map's paths on either side.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -310,13 +310,13 @@ class ConsensusMode(RobustMode):
         open meanwhile): at the stated noise a local outlier fits (Sphere2500 + 1000 local seed 1:
         11 went in, 4.41 m; local groups seed 3: 10, 2.36 m). Bounded: where every loop is short
         (Sphere400's span 20) the noise would never be known (43 of 380 taken). A loop closure across
-        an open gap does not wait: its group decides it (the one-step guess is a short loop)."""
+        an open gap's one-step guess does not wait: its group decides it."""
         if final or self._scale_known():
             return lambda index: False
         reach = self.reach
         limit = self.chain.newest() - WAIT_WINDOWS * self.config["consensus.window"]
         return lambda index: (self._links[index].target - self._links[index].source <= reach
-                              and self._links[index].target > limit and not self._across_open_gap(index))
+                              and self._links[index].target > limit and not self._gap_guess(index))
 
     def _sync(self, view: GraphView) -> None:
         """Take the odometry the graph folded since the last call; note the unknown steps."""
@@ -361,13 +361,19 @@ class ConsensusMode(RobustMode):
         group.take(older, newer, lc.index)
         self._group_of[lc.index] = group
 
-    def _across_open_gap(self, index: int) -> bool:
-        """Whether a loop closure is of a gap's group no set of which went in yet: only that group
-        decides it, not agree or singles (the estimate across an unknown step is whatever the
-        odometry's guess put there: agree took the one-step guess of core.gaps at once, and then
-        rejected every loop closure across the gap that contradicted it: ais2klinik x1.4e6)."""
+    def _gap_guess(self, index: int) -> bool:
+        """Whether a loop closure is the one-step guess across an open gap (core.gaps, gap_sigma: it
+        spans exactly the unknown step, and no set of its group went in yet): only the gap group
+        decides it, not agree or singles; the estimate across an unknown step is the guess itself,
+        so agree took it at once and then rejected what contradicted it (ais2klinik x1.4e6). The
+        other loop closures across the gap may still go in alone: making the group decide all of
+        them (session 21, bf68623) left cubicle's, whose pairwise cycles its 1e12 informations fail,
+        pending to the end (5951 true rejected, 1.3 m from the optimum, against 1261 and 0.016 m)."""
         group = self._group_of.get(index)
-        return group is not None and group.gap is not None and not group.accepted
+        if group is None or group.gap is None or group.accepted:
+            return False
+        link = self._links[index]
+        return link.source == group.gap - 1 and link.target == group.gap
 
     def _gap_group(self, older: int, newer: int) -> Optional[Group]:
         """The group of the loop closures across an unknown odometry step between ``older`` and
@@ -413,7 +419,7 @@ class ConsensusMode(RobustMode):
         agreed = []
         for index, x in zip(candidates, chi2):
             link = self._links[index]
-            if waits(index) or self._across_open_gap(index):
+            if waits(index) or self._gap_guess(index):
                 continue
             if x <= self.agree_bound * self._scale:
                 agreed.append(index)
@@ -690,7 +696,7 @@ class ConsensusMode(RobustMode):
         loop closure alone closing a long loop (Manhattan 327 -> 2907) that random, local and
         group outliers, metres off, never come near."""
         waits = self._waits(final)
-        todo = [i for i in self._pending if i not in self._single_tested and not waits(i) and not self._across_open_gap(i)]
+        todo = [i for i in self._pending if i not in self._single_tested and not waits(i) and not self._gap_guess(i)]
         if not todo:
             return []
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
