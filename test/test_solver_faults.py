@@ -114,10 +114,13 @@ def test_a_loop_closure_cholesky_calls_indeterminate_goes_in_solved_by_qr(mode):
         probe._apply_unsafe(gtsam.NonlinearFactorGraph(), gtsam.Values(),
                             probe.mode.select([probe.loop_closures[max(probe.loop_closures)]], None), [])
 
-    b = run(stream(bad), mode)
+    b = Backend(make_mode(mode, 2), BackendSettings(dim=2, update_every=5))
+    reports = b.run(stream(bad))
     index = bad_index_of(b, bad)
     assert b.rejected["solver_error"] == 0 and index not in b._isolated and b.in_graph(index)
     assert any("solved in batch" in f and "Indeterminate" in f for f in b.faults), b.faults
+    faulted = [r for r in reports if r.error]
+    assert faulted and all(r.recovered for r in faulted), faulted  # the node logs these as warnings
     assert len(b.poses()) == 41 and np.all(np.isfinite(positions(b)))
     assert converged_on_its_graph(b)
 
@@ -181,7 +184,7 @@ def test_failing_odometry_is_folded_with_unit_information():
     reports = b.flush()
     assert b.rejected["solver_error"] == 1
     assert 1000 in b.poses() and np.all(np.isfinite(positions(b)))
-    assert any("unit information" in (r.error or "") for r in reports)
+    assert any("unit information" in (r.error or "") and not r.recovered for r in reports)
     b.submit(Edge(1000, 1001, gtsam.Pose2(1.0, 0.0, 0.0), INFO, EdgeKind.ODOMETRY, 101.0))
     b.flush()
     assert b.poses()[1000].between(b.poses()[1001]).x() == pytest.approx(1.0, abs=1e-3)

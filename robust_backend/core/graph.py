@@ -123,7 +123,8 @@ class UpdateReport:
     loop_closures_removed: int
     seconds: float
     changed: List[int] = field(default_factory=list)  # loop closures whose decision changed
-    error: Optional[str] = None
+    error: Optional[str] = None  # the solver faults of this update, "; "-joined
+    recovered: bool = True  # each of them solved by the batch retry, nothing refused or weakened
 
 
 class _NewFactors:
@@ -183,6 +184,7 @@ class Backend:
         self.rejected.clear()
         self._isolated: set = set()  # loop closures refused by the solver (solver_error), never re-decided
         self.faults: List[str] = []  # one line per solver fault (rolled back), newest last
+        self._fault_recovered: List[bool] = []  # per fault: the batch retry solved the same update
         self._tx: Optional[_Transaction] = None
         self._batch = False  # updates are fresh iSAM2s over every factor (a failed update's retry)
         self._cholesky_backoff = CHOLESKY_RETRY_UPDATES
@@ -390,7 +392,7 @@ class Backend:
         if not changed:
             return []
         return [UpdateReport(max(self._next_group - 1, 0), 0, 0, 0, time.perf_counter() - start, changed,
-                             self._faults_since(faults))]
+                             *self._faults_since(faults))]
 
     def _converge(self, interrupted: Optional[Callable[[], bool]] = None) -> Tuple[int, bool]:
         """Full relinearisations until no keyframe moves more than final_tolerance or the objective
@@ -640,7 +642,7 @@ class Backend:
         self.updates += 1
         self.odometry.extend(odometry)
         return UpdateReport(group, keyframes, len(selection.add), len(selection.remove),
-                            time.perf_counter() - start, changed, self._faults_since(faults))
+                            time.perf_counter() - start, changed, *self._faults_since(faults))
 
     def _view(self) -> GraphView:
         return GraphView(self.odometry, self._estimate, self.loop_closures, self.newest_keyframe,
@@ -667,7 +669,7 @@ class Backend:
             changed = self._apply(gtsam.NonlinearFactorGraph(), gtsam.Values(), selection, [])
             self.updates += 1
             reports.append(UpdateReport(self._next_group, 0, len(selection.add), len(selection.remove),
-                                        time.perf_counter() - start, changed, self._faults_since(faults)))
+                                        time.perf_counter() - start, changed, *self._faults_since(faults)))
         return reports, False
 
     def _apply(self, graph, values, selection: Selection, touched: List[int], odometry: List[Edge] = ()) -> List[int]:
@@ -750,7 +752,7 @@ class Backend:
             raise first
         finally:
             self._retry_by_qr = False
-        self._fault(f"{what} failed incrementally, rolled back and solved in batch: {_text(first)}")
+        self._fault(f"{what} failed incrementally, rolled back and solved in batch: {_text(first)}", recovered=True)
         return changed
 
     def _transaction(self, graph, values, selection: Selection, touched: List[int], batch: bool = False) -> List[int]:
@@ -832,12 +834,15 @@ class Backend:
         within MAX_ESTIMATE."""
         return estimate_is_sane(estimate, new_values, self.dim)
 
-    def _fault(self, message: str) -> None:
-        log.error("solver fault: %s [solver_error]", message)
+    def _fault(self, message: str, recovered: bool = False) -> None:
+        """One solver fault; ``recovered``: the batch retry solved the same update (a warning, not an error)."""
+        (log.warning if recovered else log.error)("solver fault: %s [solver_error]", message)
         self.faults.append(message)
+        self._fault_recovered.append(recovered)
 
-    def _faults_since(self, n: int) -> Optional[str]:
-        return "; ".join(self.faults[n:]) or None
+    def _faults_since(self, n: int) -> Tuple[Optional[str], bool]:
+        """UpdateReport's ``error`` and ``recovered`` for the faults after the first ``n``."""
+        return "; ".join(self.faults[n:]) or None, all(self._fault_recovered[n:])
 
     def _isolate(self, indices: List[int]) -> List[int]:
         """Loop closures the solver cannot take: rejected for good and counted as solver_error."""

@@ -610,7 +610,9 @@ class BackendNode(Node):
             self.get_logger().debug(
                 f"update: group {report.group}, {report.keyframes} keyframes, +{report.loop_closures_added}/"
                 f"-{report.loop_closures_removed} loop closures, {report.seconds:.6f} s")
-            if report.error:
+            if report.error and report.recovered:
+                self.get_logger().warning(f"solver fault, solved in batch (nothing lost): {report.error} [solver_error]")
+            elif report.error:
                 self.get_logger().error(f"solver fault, rolled back (the node goes on): {report.error} [solver_error]")
         if result.error:
             self._count("solver_error")
