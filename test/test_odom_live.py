@@ -92,6 +92,8 @@ def test_bad_odom_and_stamp_loop_closures_are_refused_and_the_map_goes_on(tmp_pa
         assert msg_to_stamp(m.header.stamp) == sim.time_of(i)
         assert np.allclose(msg_to_pose(m.pose.pose, 2).matrix(), sim.odom[i].matrix(), atol=1e-9)
     assert d["odom_edges_from_growth"] == str(POSES - 1) and d["stamp_loops_corrected"] == "0"
+    path = run.recording.paths[-1][1]  # each path pose at its keyframe's time, keyframe 0's own included
+    assert [msg_to_stamp(p.header.stamp) for p in path.poses] == [sim.time_of(i) for i in range(POSES)]
 
     s = R.scores(run, sim, "gauss")
     print(f"\nodom input, gauss: path RMSE {s['path_rmse_m']:.4f} m, as keyframe edges {s['edges_rmse_m']:.4f} m, "

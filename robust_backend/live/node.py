@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import Any, Deque, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Deque, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -713,7 +713,7 @@ class BackendNode(Node):
         """Path and markers of the current estimate (called under the lock)."""
         poses = self.backend.poses()
         frame = str(self.values["map_frame"])
-        path = path_message(self.types, self.live.order, poses, self.backend.keyframe_stamp, frame)
+        path = path_message(self.types, self.live.order, poses, self._keyframe_stamps(), frame)
         segments = []
         for index, decision in self.backend.decisions.items():
             if decision.state is State.PENDING:
@@ -725,6 +725,14 @@ class BackendNode(Node):
         stamp = max((self.backend.keyframe_stamp.get(k, 0.0) for k in poses), default=0.0)
         markers = marker_array(self.types, segments, frame, stamp, float(self.values["markers.line_width"]))
         return path, markers
+
+    def _keyframe_stamps(self) -> Mapping[int, float]:
+        """Each keyframe's time. The Backend stamps a keyframe with the edge that makes it, so keyframe 0
+        (made by no edge) has the first odometry edge's; with odom input the keyframer knows its own."""
+        keyframes = self.keyframer.keyframes
+        if not keyframes:
+            return self.backend.keyframe_stamp
+        return collections.ChainMap({keyframes[0].id: keyframes[0].stamp}, self.backend.keyframe_stamp)
 
     def _refresh_status(self) -> None:
         """The snapshot the diagnostics timer publishes (built under the lock, by the worker)."""
