@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test demo bags results results-resume benchmarks clean
+.PHONY: venv tf2-msgs test demo bags results results-resume benchmarks clean
 
 $(STAMP): requirements.txt setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,9 +15,19 @@ $(STAMP): requirements.txt setup.py
 
 venv: $(STAMP)
 
+# /tf needs tf2_msgs, which is not on PyPI: built here from its one-line definition against the
+# venv's ROS wheels (cmake and g++, ~25 s once; scripts/build_tf2_msgs.sh). `make test` tries it;
+# where it cannot be built the node logs that /tf is off and the /tf test skips, saying why.
+TF2_STAMP := $(VENV)/.tf2_msgs-stamp
+$(TF2_STAMP): $(STAMP) scripts/build_tf2_msgs.sh
+	@if scripts/build_tf2_msgs.sh $(VENV) $(VENV)/tf2_msgs; then touch $(TF2_STAMP); \
+	else echo "tf2_msgs was not built (above): no /tf from the node in this venv; the rest works"; fi
+
+tf2-msgs: $(TF2_STAMP)
+
 # Two workers (pytest-xdist; each live test takes its own locked ROS domain): 2 cores, about half the time.
 TEST_WORKERS ?= 2
-test: venv
+test: venv tf2-msgs
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal test
 
 demo: venv

@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import math
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -167,3 +168,32 @@ def test_3d_odom_input(tmp_path):
           f"edges {s['edges_rmse_m']:.4f} m, map_to_odom error {s['map_to_odom_error']:.1e}")
     assert s["path_rmse_m"] <= 1.05 * s["edges_rmse_m"]
     assert s["map_to_odom_error"] < 1e-6
+
+
+def test_map_to_odom_is_broadcast_on_tf(tmp_path):
+    """With tf2_msgs importable (a Jazzy install, or `make tf2-msgs` in the venv) the node
+    broadcasts map -> odom on /tf with every `pose`, stamped as its odom message: /tf's transform
+    composed with that odom message's pose is the `pose` the node published for it."""
+    pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs is not on PyPI: `make tf2-msgs` builds it into the venv")
+    from msg_adapters.odom import transform_to_pose
+
+    sim = robot_sim.RobotSim(make_world("synthetic_grid", 60, 0.1, "random", 0), rate=20.0)
+    run = R.run(sim, "consensus", tmp_path)
+    assert run.finished and run.returncode == 0, run.log[-3000:]
+    assert "tf2_msgs is not importable" not in run.log and "ERROR" not in run.log, run.log[-3000:]
+    sent = {R._ns(s.stamp): s.pose for s in [*sim.samples(), run.extra["still"]]}
+    poses = {R._stamp(m): msg_to_pose(m.pose.pose, 2) for _, m in run.recording.poses}
+    tf = run.recording.tf
+    assert len(tf) == len(poses) == len(run.recording.poses) > 0
+    worst = 0.0
+    for msg in tf:
+        (transform,) = msg.transforms
+        assert (transform.header.frame_id, transform.child_frame_id) == ("map", "odom")
+        stamp = R._stamp(transform)
+        composed = transform_to_pose(transform, 2).compose(sent[stamp])
+        worst = max(worst, float(np.max(np.abs(gtsam.Pose2.Logmap(poses[stamp].between(composed))))))
+    print(f"\n/tf: {len(tf)} map -> odom broadcasts, one per pose; max |tf * odom - pose| {worst:.1e}")
+    assert worst < 1e-9
+    # the correction moved: /tf follows map_to_odom, not one fixed transform
+    first, last = (transform_to_pose(m.transforms[0], 2) for m in (tf[0], tf[-1]))
+    assert np.max(np.abs(gtsam.Pose2.Logmap(first.between(last)))) > 1e-3

@@ -132,6 +132,7 @@ class Recording:
     keyframes: List[Any] = field(default_factory=list)  # nav_msgs/Odometry announcements (odom input)
     poses: List[Tuple[float, Any]] = field(default_factory=list)  # (arrival, nav_msgs/Odometry `pose`)
     map_to_odom: List[Any] = field(default_factory=list)  # geometry_msgs/TransformStamped
+    tf: List[Any] = field(default_factory=list)  # tf2_msgs/TFMessage on /tf (when tf2_msgs is importable)
 
 
 class Ros:
@@ -167,6 +168,12 @@ class Ros:
         n.create_subscription(Odometry, "keyframes", lambda m: self._append("keyframes", m), deep)
         n.create_subscription(Odometry, "pose", lambda m: self._append("poses", (time.monotonic(), m)), deep)
         n.create_subscription(TransformStamped, "map_to_odom", lambda m: self._append("map_to_odom", m), deep)
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:  # not on PyPI: `make tf2-msgs` builds it into the venv
+            pass
+        else:
+            n.create_subscription(TFMessage, "/tf", lambda m: self._append("tf", m), deep)
         self.odometry_pub = None
         self.odom_pub = None
         self.loop_pub = None
@@ -253,7 +260,7 @@ class Ros:
         with self._lock:
             return Recording(list(self.rec.paths), list(self.rec.decisions), dict(self.rec.diagnostics or {}),
                              self.rec.diagnostics_count, self.rec.markers, list(self.rec.keyframes),
-                             list(self.rec.poses), list(self.rec.map_to_odom))
+                             list(self.rec.poses), list(self.rec.map_to_odom), list(self.rec.tf))
 
     def wait_until(self, predicate, timeout: float, period: float = 0.05) -> bool:
         deadline = time.monotonic() + timeout
