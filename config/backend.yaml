@@ -134,8 +134,10 @@
       min_support: 3
       # [ro] consensus: the map is loose where it knows a relative position only to more than this many odometry steps
       loose_steps: 5.0
-      # [ro] consensus: members a set needs to pass against a loose map path
+      # [ro] consensus: members the lone pool's consistent set needs (twice that: a set revoking others along a loose path)
       loose_support: 6
+      # [ro] consensus: members one revisit's consistent set needs to pass against a loose map path (loose_support while the stream shows over 3 rejected loop closures per accepted one)
+      run_support: 4
       # [ro] consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by
       scale_prior_dof: 5.0
       # [ro] consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling

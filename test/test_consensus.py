@@ -343,6 +343,47 @@ def test_a_groups_set_is_searched_again_when_its_members_stop_waiting(monkeypatc
     assert tested == [[0, 1, 2, 3, 4]]
 
 
+@pytest.mark.parametrize("all_pass, crowded", [(True, False), (False, False), (True, True)])
+def test_a_revisit_short_only_of_support_is_tested_again_at_run_support(monkeypatch, all_pass, crowded):
+    """A group's set whose every member passed against a loose map, short only of
+    ``consensus.run_support`` (4), is tested again as soon as it has that many: Bicocca's revisits
+    of 4 - 5 waited for twice their first set of 3 and never got there (2.8 m on Bicocca 0.250 -
+    0.325, 1.05 after). A set the test failed is tested again when twice as large, as before; and
+    where the stream has shown mostly outliers (here 10 rejected, none accepted) a loose set needs
+    ``consensus.loose_support`` (6) as before (Ring + 1000 group seed 2 took a false group at 4)."""
+    from robust_backend.robust.consensus import Group
+
+    mode = _mode_on_a_chain()
+    if crowded:
+        mode._rejected.update((1000 + k, None) for k in range(10))
+    group = Group(0, [], [10, 10], [40, 40])
+    mode._groups.append(group)
+    mode._open.append(group)
+    for i in range(3):
+        _member(mode, i, 10 + i, 40 + i, 0.0, group)
+    tested = []
+
+    def innovation(members, view, scale=None):  # the map loose; every member passes, or one
+        tested.append(list(members))
+        return (list(members) if all_pass else list(members[:1])), True
+
+    monkeypatch.setattr(mode, "_innovation", innovation)
+    monkeypatch.setattr(mode, "_waits", lambda final: lambda index: False)
+    monkeypatch.setattr(mode, "_conflict", lambda members: [])
+    assert mode._sets(None, final=False) == [] and tested == [[0, 1, 2]]
+    _member(mode, 3, 13, 43, 0.0, group)
+    taken = mode._sets(None, final=False)
+    if all_pass and not crowded:
+        assert tested[-1] == [0, 1, 2, 3] and taken == [0, 1, 2, 3] and group.provisional
+    elif all_pass:
+        assert tested == [[0, 1, 2]] and taken == []  # it waits for 6
+        for i in (4, 5):
+            _member(mode, i, 10 + i, 40 + i, 0.0, group)
+        assert mode._sets(None, final=False) == [0, 1, 2, 3, 4, 5]
+    else:
+        assert tested == [[0, 1, 2]] and taken == []  # waits for 6
+
+
 def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
     """At the end of the stream a closed group's rejected members that hold a consistent set take
     the innovation test again and go in where the final map is tight, not where it is loose; an

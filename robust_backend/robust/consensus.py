@@ -13,7 +13,8 @@ them). Each update, for the loop closures whose keyframes are folded:
    keyframes of the group's (the run of loop closures one revisit produces); the largest
    mutually consistent set of a group (:mod:`.pairwise`, PCM's cycle test through the odometry)
    with ``consensus.min_support`` members takes the innovation test; where the marginal is
-   loose it needs ``consensus.loose_support`` members and is provisional.
+   loose it needs ``consensus.run_support`` members (``loose_support`` where the stream shows
+   mostly outliers) and is provisional.
 4. **conflicts**: a set the map rejects is tried against the least uncertain path through the
    odometry and the accepted groups (:mod:`.map_path`) with provisional or weak groups left out;
    if it then passes with more members than each, they are revoked (``removeFactorIndices``),
@@ -64,6 +65,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.min_support": 3,
     "consensus.loose_steps": 5.0,
     "consensus.loose_support": 6,
+    "consensus.run_support": 4,
     "consensus.scale_prior_dof": 5.0,
     "consensus.noise_scale": 1.0,
 }
@@ -74,7 +76,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.window": "consensus: keyframes within which loop closures of one revisit are grouped",
     "consensus.min_support": "consensus: mutually consistent loop closures a set needs before the map test",
     "consensus.loose_steps": "consensus: the map is loose where it knows a relative position only to more than this many odometry steps",
-    "consensus.loose_support": "consensus: members a set needs to pass against a loose map path",
+    "consensus.loose_support": "consensus: members the lone pool's consistent set needs (twice that: a set revoking others along a loose path)",
+    "consensus.run_support": "consensus: members one revisit's consistent set needs to pass against a loose map path (loose_support while the stream shows over 3 rejected loop closures per accepted one)",
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
     "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
 }
@@ -85,6 +88,7 @@ _VALIDATORS = {
     "consensus.min_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
     "consensus.loose_steps": lambda k, v: P.number(k, v, low=0.0),
     "consensus.loose_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
+    "consensus.run_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
     "consensus.noise_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True, high=1e6),
 }
@@ -97,6 +101,9 @@ MAX_GROUP = 40
 #: An odometry step whose sd exceeds this (m and rad) in every direction is unknown: the bridge of an
 #: odometry gap (core.gaps.UNKNOWN_SIGMA, 1000 m); loop closures across it form one group (_add).
 UNKNOWN_STEP_SD = 100.0
+#: A revisit's loose set needs only ``consensus.run_support`` members while the stream has shown at
+#: most this many rejected loop closures per accepted one (_run_support).
+RUN_ODDS = 3.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
 KNOWN_REDUNDANCY = 30
@@ -140,7 +147,7 @@ class Group:
     members: List[int]
     older: List[int]  # [lo, hi]
     newer: List[int]
-    tried: int = 0  # size of the last set tested (a failed group is tested again when twice as big)
+    retry_at: int = 0  # a failed group's set is tested again once this large (_sets, _map_test)
     best: Optional[List[int]] = None  # its largest consistent pending set (None: to be found again)
     accepted: Set[int] = field(default_factory=set)
     provisional: bool = False  # accepted on a loose test: a larger conflicting set may revoke it
@@ -567,13 +574,14 @@ class ConsensusMode(RobustMode):
         taken: List[int] = []
         for g in list(self._open):
             pending = [i for i in g.members if self._state.get(i) is State.PENDING and not waits(i)][-MAX_GROUP:]
-            if len(pending) < max(support, 2 * g.tried):
+            need = max(support, g.retry_at)
+            if len(pending) < need:
                 continue
             if g.best is None or g.searched != pending:
                 g.best, g.searched = self._consistent(pending, g.gap is not None), pending
-            if len(g.best) < max(support, 2 * g.tried):
+            if len(g.best) < need:
                 continue
-            g.tried = len(g.best)
+            g.retry_at = 2 * len(g.best)  # should it fail (_map_test may lower it)
             self.stats.sets_tested += 1
             passed = self._map_test(g.best, view)
             if passed:
@@ -650,16 +658,38 @@ class ConsensusMode(RobustMode):
         return hit
 
     def _map_test(self, members: List[int], view: GraphView) -> List[int]:
-        """The set through the innovation test, with ``consensus.loose_support`` members needed
-        where the map is loose; failing, it may still win a conflict (:meth:`_conflict`). Empty:
-        the set does not go in."""
+        """The set (of one group) through the innovation test, with ``consensus.run_support``
+        members needed where the map is loose; failing, it may still win a conflict
+        (:meth:`_conflict`). Empty: the set does not go in. A set that failed only for support
+        (every member passed, the map loose) is tested again once it has ``run_support``, not
+        twice its size: Bicocca's revisits of 4 - 5 loop closures waited for 6 (the lone pool's
+        ``loose_support``, which they needed until session 22), then 8 - 10, and never got there
+        (2.8 m instead of 1.05 on Bicocca 0.250 - 0.325). One revisit's members are tested
+        against each other through a few steps of odometry, a tight test; the lone pool's
+        through long loops, so it keeps 6 (at 4, 30 random outliers beside 36 lone loop
+        closures formed cliques: test_lone_loop_closures_in_long_loops)."""
         passed, loose = self._innovation(members, view)
         tight = not loose and self._scale_known()  # before the graph shows its noise, the stated one is all there is
-        if len(passed) >= self.config["consensus.min_support" if tight else "consensus.loose_support"]:
+        support = self.config["consensus.min_support"] if tight else self._run_support()
+        if len(passed) >= support:
             for index in passed:
                 self._group_of[index].provisional = self._group_of[index].provisional or not tight
             return passed
+        if len(passed) == len(members):
+            self._group_of[members[0]].retry_at = support
         return self._conflict(members)
+
+    def _run_support(self) -> int:
+        """Members one revisit's consistent set needs against a loose map: ``consensus.run_support``,
+        or the lone pool's ``consensus.loose_support`` while the stream has shown more than
+        RUN_ODDS rejected loop closures per accepted one (Ring + 1000 group seed 2: four of a false
+        group of ten passed the loose ring where all 421 decided so far were rejected, 85 m;
+        Bicocca's true runs of 4 - 5 came at odds up to 2.4)."""
+        rejected = len(self._rejected)
+        accepted = sum(1 for state in self._state.values() if state is State.ACCEPTED)
+        if rejected + 1 > RUN_ODDS * (accepted + 1):
+            return self.config["consensus.loose_support"]
+        return self.config["consensus.run_support"]
 
     def _innovation(self, members: List[int], view: GraphView,
                     scale: Optional[float] = None) -> Tuple[List[int], bool]:
