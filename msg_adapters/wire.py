@@ -171,22 +171,19 @@ def covariance_to_information(covariance: Sequence[float], dim: int) -> np.ndarr
     return _information_of(np.ascontiguousarray(cov).tobytes(), dim).copy()
 
 
-def core_covariance(covariance: np.ndarray, dim: int) -> np.ndarray:
-    """A 6x6 ROS-order covariance as the core's tangent order: (x, y, rot z) in 2D, (rot, trans) in 3D."""
-    if dim == 2:
-        return np.asarray(covariance)[np.ix_(PLANAR_SLOTS, PLANAR_SLOTS)]
-    if dim == 3:
-        return ros_to_gtsam_order(covariance)
-    raise WireError("wrong_dimension", f"dim must be 2 or 3, not {dim!r}")
-
-
 @functools.lru_cache(maxsize=1024)
 def _information_of(covariance: bytes, dim: int) -> np.ndarray:
     """The checked inversion, cached by the covariance's bytes: a front-end sends the same few
     covariances (Bovisa-04: 198 distinct in 11589 edges), and at ~250 us each the conversion of a
     burst held the worker back (the node's receive threads share the GIL with it). Failures raise
     and are not cached."""
-    block = core_covariance(np.frombuffer(covariance, dtype=float).reshape(6, 6), dim)
+    cov = np.frombuffer(covariance, dtype=float).reshape(6, 6)
+    if dim == 2:
+        block = cov[np.ix_(PLANAR_SLOTS, PLANAR_SLOTS)]
+    elif dim == 3:
+        block = ros_to_gtsam_order(cov)
+    else:
+        raise WireError("wrong_dimension", f"dim must be 2 or 3, not {dim!r}")
     if not np.all(np.isfinite(block)):
         raise WireError("not_finite", "covariance has a NaN/inf value")
     if not is_positive_definite(block):

@@ -131,57 +131,6 @@ def test_a_stamp_maps_to_the_nearest_keyframe_corrected_by_the_odometry_between(
     assert (e.source, e.target, e.kind) == (0, 2, EdgeKind.LOOP_CLOSURE) and e.stamp == pytest.approx(12.0)
     assert e.measurement.x() == pytest.approx(2.0) and abs(e.measurement.y()) < 1e-12  # corrected to keyframe 0
     assert resolver.corrected == 1
-    # the messages' covariance does not grow: 0.32 of a keyframe step's odometry_sigmas is added
-    step = sigmas_covariance(KeyframeSettings().odometry_sigmas)[np.ix_((0, 1, 5), (0, 1, 5))]
-    assert np.allclose(kf.covariance_to(kf.by_id[0], 10.32), 0.32 * step)
-    assert np.all(np.linalg.eigvalsh(np.linalg.inv(e.information)) > 1.0)  # the sent covariance was eye(3)
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_the_correction_covariance_is_the_messages_growth(dim):
-    """A source whose covariance grows by D per message: the odometry between keyframe 1 (t = 11 s,
-    yaw 0.5) and 11.45 s is 4.5 D rotated into the keyframe's axes; 0.4 s before it, 4 D."""
-    grow = np.diag([2.0, 1.0, 1.0, 1.0, 1.0, 3.0]) * 1e-3  # ROS order: x, y, z, rot x, rot y, rot z
-    kf = Keyframer(dim, KeyframeSettings(distance=1.0))
-    for i in range(31):  # turning: the keyframe's axes are not the odometry frame's
-        kf.offer(_sample(dim, 10.0 + 0.1 * i, 0.1 * i, yaw=0.05 * i, cov=COV + grow * i))
-    k = kf.by_id[1]
-    assert k.stamp == pytest.approx(11.0)
-    c, s_ = math.cos(0.5), math.sin(0.5)
-    r = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-    trans, rot = r.T @ np.diag([2.0, 1.0, 1.0]) @ r * 1e-3, np.diag([1.0, 1.0, 3.0]) * 1e-3
-    per_message = np.block([[trans[:2, :2], np.zeros((2, 1))], [np.zeros((1, 2)), rot[2:, 2:]]]) if dim == 2 \
-        else np.block([[rot, np.zeros((3, 3))], [np.zeros((3, 3)), trans]])
-    assert np.allclose(kf.covariance_to(k, 11.45), 4.5 * per_message)
-    assert np.allclose(kf.covariance_to(k, 10.6), 4.0 * per_message)
-
-
-def _exp(pose, xi):
-    return pose.compose(type(pose).Expmap(xi))
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_a_corrected_loop_closure_weighs_both_corrections_to_first_order(dim):
-    """T_A_B = C_a Z C_b^-1 with C_a, Z, C_b each perturbed on the right by its own noise: the
-    spread of T_A_B's error over 8000 draws is the covariance the resolver gives it (within 5 %)."""
-    from robust_backend.live.stamped_loops import _corrected
-    n = 3 if dim == 2 else 6
-    rng = np.random.default_rng(7)
-    c_a, z, c_b = _pose(dim, 0.4, 0.1, 0.3), _pose(dim, 3.0, -1.0, 1.2), _pose(dim, -0.3, 0.2, -0.5)
-    def spd(scale):
-        m = rng.normal(size=(n, n))
-        return scale * (m @ m.T / n + np.eye(n))
-    s_a, s_z, s_b = spd(1e-4), spd(4e-4), spd(2e-4)
-    mean, information = _corrected(z, np.linalg.inv(s_z), (c_a, s_a), (c_b, s_b))
-    draws = []
-    for _ in range(8000):
-        ea, ez, eb = (rng.multivariate_normal(np.zeros(n), s) for s in (s_a, s_z, s_b))
-        t = _exp(c_a, ea).compose(_exp(z, ez)).compose(_exp(c_b, eb).inverse())
-        draws.append(type(t).Logmap(mean.between(t)))
-    spread = np.cov(np.array(draws).T)
-    sigma = np.linalg.inv(information)
-    assert np.allclose(spread, sigma, atol=0.05 * np.abs(sigma).max()), (spread, sigma)
-    assert not np.allclose(sigma, s_z, atol=0.05 * np.abs(sigma).max())  # the corrections do add
 
 
 def test_too_old_is_refused_at_once_too_new_waits_then_is_refused():

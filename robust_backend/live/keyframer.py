@@ -28,7 +28,7 @@ import numpy as np
 from msg_adapters import wire
 from msg_adapters.odom import OdomSample
 
-from ..core.edges import Edge, EdgeKind, Pose, interpolate, is_positive_definite, rotate_covariance, rotation_matrix
+from ..core.edges import Edge, EdgeKind, Pose, interpolate, rotate_covariance, rotation_matrix
 
 #: default sigmas of an odometry edge when the messages' covariance does not grow (x, y, z, rot x, rot y, rot z)
 DEFAULT_SIGMAS = (0.05, 0.05, 0.05, 0.02, 0.02, 0.02)
@@ -122,13 +122,10 @@ class Keyframer:
     def _due(self, head: Keyframe, sample: OdomSample) -> bool:
         s = self.settings
         moved = head.pose.between(sample.pose)
-        return (self._distance(moved) >= s.distance or rotation_angle(moved) >= s.angle
+        distance = float(np.linalg.norm(np.asarray(moved.translation()))) if self.dim == 3 else math.hypot(
+            moved.x(), moved.y())
+        return (distance >= s.distance or rotation_angle(moved) >= s.angle
                 or (s.period > 0 and sample.stamp - head.stamp >= s.period - 1e-9))
-
-    def _distance(self, moved: Pose) -> float:
-        if self.dim == 3:
-            return float(np.linalg.norm(np.asarray(moved.translation())))
-        return math.hypot(moved.x(), moved.y())
 
     def _make(self, sample: OdomSample) -> Keyframe:
         keyframe = Keyframe(len(self.keyframes), sample.stamp, sample.pose, sample.covariance)
@@ -163,36 +160,6 @@ class Keyframer:
             return after.pose
         before = self._samples[i - 1]
         return interpolate(before.pose, after.pose, (stamp - before.stamp) / (after.stamp - before.stamp))
-
-    def covariance_to(self, keyframe: Keyframe, stamp: float) -> np.ndarray:
-        """Covariance (core tangent order, the keyframe's axes) of the odometry between ``keyframe``
-        and the robot at ``stamp`` (a time the samples cover): the growth of the messages' covariance
-        between the two when it is positive definite, as for an edge; else ``odometry_sigmas``'s
-        covariance times the share of a keyframe step the motion between them is (distance, angle
-        or period, the largest; at most 1)."""
-        growth = self._covariance_at(stamp) - keyframe.covariance
-        if stamp < keyframe.stamp:
-            growth = -growth
-        block = wire.core_covariance(rotate_covariance(growth, rotation_matrix(keyframe.pose).T), self.dim)
-        if is_positive_definite(block):
-            return block
-        s = self.settings
-        moved = keyframe.pose.between(self.pose_at(stamp))
-        shares = [self._distance(moved) / s.distance if s.distance > 0 else 1.0,
-                  rotation_angle(moved) / s.angle if s.angle > 0 else 1.0,
-                  abs(stamp - keyframe.stamp) / s.period if s.period > 0 else 0.0]
-        share = min(1.0, max(shares))
-        return share * wire.core_covariance(sigmas_covariance(s.odometry_sigmas), self.dim)
-
-    def _covariance_at(self, stamp: float) -> np.ndarray:
-        """The messages' covariance at ``stamp`` (covered by the samples), linear between the two around it."""
-        i = bisect.bisect_left(self._stamps, stamp)
-        after = self._samples[i]
-        if after.stamp == stamp or i == 0:
-            return after.covariance
-        before = self._samples[i - 1]
-        t = (stamp - before.stamp) / (after.stamp - before.stamp)
-        return (1.0 - t) * before.covariance + t * after.covariance
 
     def keyframe_near(self, stamp: float) -> Optional[Keyframe]:
         """The keyframe nearest in time to ``stamp`` (None before the first)."""

@@ -4,9 +4,8 @@ A time t is mapped to the keyframe nearest to it, K, and the measurement correct
 odometry between K and t: a loop closure measuring T_a_b between the robot at times a and b
 becomes T_A_B = T_A_a * T_a_b * T_B_b^-1 with T_K_t = T_odom_K^-1 * T_odom(t), the odometry pose
 at t interpolated between the two samples around it (the identity when t is K's own time). Its
-covariance grows by the odometry's between K and t (Keyframer.covariance_to), to first order:
-Sigma_A_B = Ad(T_B_b T_a_b^-1) Sigma_A_a Ad^T + Ad(T_B_b) (Sigma_a_b + Sigma_B_b) Ad(T_B_b)^T
-(right perturbations, GTSAM's convention). Its stamp becomes the newer keyframe's time, as for any edge.
+covariance is kept as sent (the correction spans less than a keyframe step of odometry). Its
+stamp becomes the newer keyframe's time, as for any edge.
 
 When a time is not covered yet, the loop closure waits:
 * newer than the newest odometry sample: until odometry reaches it, as long as odometry keeps
@@ -23,8 +22,6 @@ from __future__ import annotations
 
 from typing import List, Optional, Tuple, Union
 
-import numpy as np
-
 from msg_adapters.odom import NamedLoop
 
 from ..core.edges import Edge, EdgeKind, Pose
@@ -32,7 +29,6 @@ from .keyframer import Keyframer
 from .live import Refusal
 
 Name = Union[int, float]
-Correction = Tuple[Pose, np.ndarray]  # T_keyframe_t and its covariance (core tangent order)
 HARD_WAIT = 10.0  # a loop closure waits for odometry at most this many times ``wait``
 
 
@@ -94,17 +90,16 @@ class StampResolver:
                 return end
             ends.append(end)
         (a, t_a), (b, t_b) = ends
-        measurement, information = loop.measurement, loop.information
+        measurement = loop.measurement
         if t_a is not None or t_b is not None:
-            measurement, information = _corrected(measurement, information, t_a, t_b)
+            measurement = _corrected(measurement, t_a, t_b)
             self.corrected += 1
         stamp = max(self.keyframer.by_id[k].stamp if k in self.keyframer.by_id else loop.stamp for k in (a, b))
-        return Edge(a, b, measurement, information, EdgeKind.LOOP_CLOSURE, stamp)
+        return Edge(a, b, measurement, loop.information, EdgeKind.LOOP_CLOSURE, stamp)
 
-    def _end(self, name: Name, waited: bool, silent: bool) -> Union[None, Refusal, Tuple[int, Optional[Correction]]]:
-        """(keyframe, (T_keyframe_t, its covariance) or None when no correction is needed), None to
-        wait, or a Refusal. ``waited``: ``wait`` s since the loop closure came; ``silent``: odometry
-        gave up on it."""
+    def _end(self, name: Name, waited: bool, silent: bool) -> Union[None, Refusal, Tuple[int, Optional[Pose]]]:
+        """(keyframe, T_keyframe_t or None when no correction is needed), None to wait, or a Refusal.
+        ``waited``: ``wait`` s since the loop closure came; ``silent``: odometry gave up on it."""
         if isinstance(name, int):
             return name, None
         kf = self.keyframer
@@ -125,25 +120,13 @@ class StampResolver:
         keyframe = kf.keyframe_near(name)
         if keyframe.stamp == name:
             return keyframe.id, None
-        return keyframe.id, (keyframe.pose.between(kf.pose_at(name)), kf.covariance_to(keyframe, name))
+        return keyframe.id, keyframe.pose.between(kf.pose_at(name))
 
 
-def _corrected(z: Pose, information: np.ndarray, c_a: Optional[Correction],
-               c_b: Optional[Correction]) -> Tuple[Pose, np.ndarray]:
-    """T_A_B = T_A_a * T_a_b * T_B_b^-1 and its information (a missing correction is the identity,
-    exactly known)."""
-    identity = type(z)()
-    t_a, sigma_a = c_a if c_a is not None else (identity, None)
-    t_b, sigma_b = c_b if c_b is not None else (identity, None)
-    ad_b = t_b.AdjointMap()
-    sigma_z = np.linalg.inv(information)
-    inner = sigma_z if sigma_b is None else sigma_z + sigma_b
-    sigma = ad_b @ inner @ ad_b.T
-    if sigma_a is not None:
-        ad = t_b.compose(z.inverse()).AdjointMap()
-        sigma = sigma + ad @ sigma_a @ ad.T
-    sigma = 0.5 * (sigma + sigma.T)
-    return t_a.compose(z).compose(t_b.inverse()), np.linalg.inv(sigma)
+def _corrected(z: Pose, t_a: Optional[Pose], t_b: Optional[Pose]) -> Pose:
+    """T_A_B = T_A_a * T_a_b * T_B_b^-1 (a missing correction is the identity)."""
+    out = z if t_a is None else t_a.compose(z)
+    return out if t_b is None else out.compose(t_b.inverse())
 
 
 def _names(loop: NamedLoop) -> str:
