@@ -18,7 +18,7 @@ pytest.importorskip("rclpy")
 if H.executable("backend_node") is None:
     pytest.skip("backend_node not installed (pip install -e . --no-deps)", allow_module_level=True)
 
-from msg_adapters.edges import msg_to_pose, msg_to_stamp  # noqa: E402
+from msg_adapters.edges import msg_to_pose, msg_to_stamp, stamp_to_ns  # noqa: E402
 from msg_adapters.odom import stamp_name  # noqa: E402
 from msg_adapters.types import rclpy_types  # noqa: E402
 from robust_backend.datasets import robot_sim  # noqa: E402
@@ -181,15 +181,18 @@ def test_map_to_odom_is_broadcast_on_tf(tmp_path):
     run = R.run(sim, "consensus", tmp_path)
     assert run.finished and run.returncode == 0, run.log[-3000:]
     assert "tf2_msgs is not importable" not in run.log and "ERROR" not in run.log, run.log[-3000:]
-    sent = {R._ns(s.stamp): s.pose for s in [*sim.samples(), run.extra["still"]]}
-    poses = {R._stamp(m): msg_to_pose(m.pose.pose, 2) for _, m in run.recording.poses}
+    def ns(header) -> int:  # a message's stamp as the integer nanoseconds the samples' times map to
+        return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+    sent = {stamp_to_ns(s.stamp): s.pose for s in [*sim.samples(), run.extra["still"]]}
+    poses = {ns(m.header): msg_to_pose(m.pose.pose, 2) for _, m in run.recording.poses}
     tf = run.recording.tf
     assert len(tf) == len(poses) == len(run.recording.poses) > 0
     worst = 0.0
     for msg in tf:
         (transform,) = msg.transforms
         assert (transform.header.frame_id, transform.child_frame_id) == ("map", "odom")
-        stamp = R._stamp(transform)
+        stamp = ns(transform.header)
         composed = transform_to_pose(transform, 2).compose(sent[stamp])
         worst = max(worst, float(np.max(np.abs(gtsam.Pose2.Logmap(poses[stamp].between(composed))))))
     print(f"\n/tf: {len(tf)} map -> odom broadcasts, one per pose; max |tf * odom - pose| {worst:.1e}")
