@@ -69,7 +69,7 @@
       odometry_sigmas: [0.05, 0.05, 0.05, 0.02, 0.02, 0.02]
       # [ro] odom messages kept to look up the pose at a loop closure's stamp; [2, 100000000]
       history: 100000
-      # [ro] s; a loop closure naming a time odometry has not reached waits while odometry arrives, and is refused as stamp_too_new once none arrived for this long (at most 10x this in all); one naming a time after the newest keyframe waits this long for a nearer keyframe, then takes the newest; [0.0, 3600.0]
+      # [ro] s; a loop closure naming a time odometry has not reached waits while odometry arrives, and is refused as stamp_too_new once none arrived for this long (at most 10x this in all); one naming a time after the newest keyframe waits, by the odometry's clock, until a keyframe at or after it is made or the odometry has gone on past it longer than the newest keyframe lies before it (then the newest; the newest too once odometry is silent this long); [0.0, 3600.0]
       stamp_wait: 5.0
       # [ro] loop closures by stamp waiting at most; beyond it the oldest is refused as stamp_wait_overflow; [1, 100000000]
       max_waiting: 10000

@@ -145,13 +145,39 @@ def test_too_old_is_refused_at_once_too_new_waits_then_is_refused():
     assert not edges and not refusals and resolver.waiting() == 1
     edges, refusals = resolver.offer(_loop(10.0, 10.75, z), now=0.5)  # covered, after the newest keyframe
     assert resolver.waiting() == 2 and not edges  # a nearer keyframe may still come
-    resolver.odometry_arrived(1.0)  # odometry alive: the one not covered waits on
-    edges, refusals = resolver.retry(now=2.6)
-    assert not refusals and resolver.waiting() == 1
-    assert len(edges) == 1 and (edges[0].source, edges[0].target) == (0, 0)  # waited, covered: the newest keyframe
+    resolver.odometry_arrived(1.0)  # odometry alive: both wait on, whatever the wall clock says
+    assert resolver.retry(now=2.6) == ([], []) and resolver.waiting() == 2
     edges, refusals = resolver.retry(now=3.0)  # odometry silent for 2 s
+    assert len(edges) == 1 and (edges[0].source, edges[0].target) == (0, 0)  # covered: the newest keyframe
     assert [r.reason for r in refusals] == ["stamp_too_new"] and "waited 3.0 s" in refusals[0].message
     assert resolver.waiting() == 0
+
+
+def test_a_stamp_after_the_newest_keyframe_waits_by_the_odometry_clock_not_the_wall_clock():
+    """Odometry callbacks lagging the loop closures by many seconds must not make a loop closure take
+    the newest keyframe where a nearer one is about to come (9 of 85 did in odom_accuracy)."""
+    kf = Keyframer(2, KeyframeSettings(distance=1.0))
+    for i in range(6):  # keyframe 0 at 10.0 s; odometry to 10.5 s
+        kf.offer(_sample(2, 10.0 + 0.1 * i, 0.1 * i))
+    resolver = StampResolver(kf, wait=10.0)
+    z = gtsam.Pose2(1.0, 0.0, 0.0)
+    assert resolver.offer(_loop(10.0, 10.7, gtsam.Pose2(0.7, 0.0, 0.0)), now=0.0) == ([], [])
+    for i in range(6, 10):  # to 10.9 s: 0.2 s after it, 0.7 s after keyframe 0: a nearer one may come
+        kf.offer(_sample(2, 10.0 + 0.1 * i, 0.1 * i))
+        resolver.odometry_arrived(50.0)
+        assert resolver.retry(now=50.0) == ([], [])  # 5x wait on the wall clock: still waits
+    kf.offer(_sample(2, 11.0, 1.0))  # keyframe 1 at 11.0 s, 0.3 s from the stamp: the nearest
+    edges, refusals = resolver.retry(now=50.0)
+    assert not refusals and [(e.source, e.target) for e in edges] == [(0, 1)]
+    assert edges[0].measurement.x() == pytest.approx(1.0)  # T_0_1 = T_0_a z T_1_b^-1 = 0.7 + 0.3
+    # a robot standing still after keyframe 1 (no keyframe comes): once the odometry has gone on longer
+    # after the stamp than keyframe 1 lies before it, keyframe 1 is the nearest there will be
+    resolver.offer(_loop(10.0, 11.2, z), now=60.0)
+    for k, stamp in enumerate((11.2, 11.3, 11.39, 11.4)):
+        kf.offer(_sample(2, stamp, 1.0))
+        edges, _ = resolver.retry(now=60.0)
+        assert len(edges) == (1 if stamp >= 11.4 else 0), stamp
+    assert (edges[0].source, edges[0].target) == (0, 1) and edges[0].measurement.x() == pytest.approx(1.0)
 
 
 def test_a_stamp_far_ahead_of_live_odometry_is_refused_after_the_hard_bound():

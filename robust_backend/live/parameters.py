@@ -138,8 +138,9 @@ def node_parameters() -> List[ParamSpec]:
                   2, 100000000, read_only=True),
         ParamSpec("keyframe.stamp_wait", 5.0, "s; a loop closure naming a time odometry has not reached waits while "
                   "odometry arrives, and is refused as stamp_too_new once none arrived for this long (at most 10x this "
-                  "in all); one naming a time after the newest keyframe waits this long for a nearer keyframe, then "
-                  "takes the newest", 0.0, 3600.0, read_only=True),
+                  "in all); one naming a time after the newest keyframe waits, by the odometry's clock, until a keyframe "
+                  "at or after it is made or the odometry has gone on past it longer than the newest keyframe lies "
+                  "before it (then the newest; the newest too once odometry is silent this long)", 0.0, 3600.0, read_only=True),
         ParamSpec("keyframe.max_waiting", 10000, "loop closures by stamp waiting at most; beyond it the oldest is "
                   "refused as stamp_wait_overflow", 1, 100000000, read_only=True),
         ParamSpec("publish_tf", True, "broadcast map_frame -> the odom frame on /tf with every pose (needs tf2_msgs "

@@ -12,10 +12,15 @@ When a time is not covered yet, the loop closure waits:
   arriving (a burst of odometry may trail the loop closures by many seconds of stamps); it is
   refused as ``stamp_too_new`` once no odometry arrived for ``wait`` s, and in any case after
   ``HARD_WAIT`` x ``wait`` s (a time far ahead of a live stream);
-* newer than the newest keyframe (but covered): until a keyframe at or after it exists (the
-  nearest may still come), at most ``wait`` s; then it takes the newest keyframe. A time older than the first keyframe (or than the
-odometry history kept) can never be covered, since odometry only goes forward: refused at once
-as ``stamp_too_old``. At most ``max_waiting`` wait; beyond, the oldest is refused as
+* newer than the newest keyframe (but covered): until the odometry shows which keyframe is
+  nearest, by the odometry's own clock: a keyframe at or after it is made, or the odometry has
+  gone on for longer after it than the newest keyframe lies before it (any later keyframe is
+  farther), or the odometry went silent as above (then the newest). Not by the wall clock: a node
+  whose odometry callbacks lag the loop closures by seconds (a burst, a busy GIL) would otherwise
+  take the newest keyframe where a nearer one was about to come (session 23: 9 of 85 loop
+  closures of ``benchmarks/odom_accuracy.py`` went one keyframe early, dcs 0.354 -> 0.439 m).
+A time older than the first keyframe (or than the odometry history kept) can never be covered,
+since odometry only goes forward: refused at once as ``stamp_too_old``. At most ``max_waiting`` wait; beyond, the oldest is refused as
 ``stamp_wait_overflow``. Pure Python, no rclpy.
 """
 from __future__ import annotations
@@ -69,7 +74,7 @@ class StampResolver:
         for arrival, loop in self._waiting:
             waited = now - arrival
             silent = now - max(arrival, self._odometry_arrival) >= self.wait or waited >= HARD_WAIT * self.wait
-            outcome = self._resolve(loop, waited >= self.wait, silent)
+            outcome = self._resolve(loop, silent)
             if outcome is None:
                 kept.append((arrival, loop))
             elif isinstance(outcome, Refusal):
@@ -80,10 +85,10 @@ class StampResolver:
         self._waiting = kept
         return edges, refusals
 
-    def _resolve(self, loop: NamedLoop, waited: bool, silent: bool) -> Union[None, Edge, Refusal]:
+    def _resolve(self, loop: NamedLoop, silent: bool) -> Union[None, Edge, Refusal]:
         ends = []
         for name in (loop.source, loop.target):
-            end = self._end(name, waited, silent)
+            end = self._end(name, silent)
             if end is None or isinstance(end, Refusal):
                 if isinstance(end, Refusal):
                     end.message = f"{_names(loop)}: {end.message}"
@@ -97,9 +102,9 @@ class StampResolver:
         stamp = max(self.keyframer.by_id[k].stamp if k in self.keyframer.by_id else loop.stamp for k in (a, b))
         return Edge(a, b, measurement, loop.information, EdgeKind.LOOP_CLOSURE, stamp)
 
-    def _end(self, name: Name, waited: bool, silent: bool) -> Union[None, Refusal, Tuple[int, Optional[Pose]]]:
+    def _end(self, name: Name, silent: bool) -> Union[None, Refusal, Tuple[int, Optional[Pose]]]:
         """(keyframe, T_keyframe_t or None when no correction is needed), None to wait, or a Refusal.
-        ``waited``: ``wait`` s since the loop closure came; ``silent``: odometry gave up on it."""
+        ``silent``: odometry gave up on it (no message for ``wait`` s, or the hard bound)."""
         if isinstance(name, int):
             return name, None
         kf = self.keyframer
@@ -115,8 +120,9 @@ class StampResolver:
                 return None
             newest = f"{last.stamp:.9f} s" if last is not None else "none yet"
             return Refusal("stamp_too_new", f"time {name:.9f} s is newer than the newest odometry ({newest})")
-        if name > kf.keyframes[-1].stamp and not waited:
-            return None
+        head = kf.keyframes[-1].stamp
+        if name > head and last.stamp - name < name - head and not silent:
+            return None  # a keyframe nearer than the newest may still come
         keyframe = kf.keyframe_near(name)
         if keyframe.stamp == name:
             return keyframe.id, None
