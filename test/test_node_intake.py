@@ -163,3 +163,39 @@ def test_raw_edges_decode_alike_with_or_without_rosbags(rosbags, monkeypatch):
     with pytest.raises(AdapterError, match="not a nav_msgs/msg/Odometry") as err:
         decode(serialize_message(msg)[:40])
     assert err.value.reason == "bad_message"
+
+
+class RecordingLogger:
+    """What _ModeLogs uses of an rclpy logger: error / warning / info, recorded."""
+
+    def __init__(self) -> None:
+        self.lines: List[tuple] = []
+
+    def error(self, text: str) -> None:
+        self.lines.append(("error", text))
+
+    def warning(self, text: str) -> None:
+        self.lines.append(("warning", text))
+
+    def info(self, text: str) -> None:
+        self.lines.append(("info", text))
+
+
+def test_the_backend_and_modes_log_through_the_node_once_and_faults_only_from_their_reports():
+    """The Backend's and the modes' Python log records reach the node's logger; a solver fault's own
+    record does not (the node logs it from the UpdateReport: it was on stderr twice)."""
+    out = RecordingLogger()
+    routed = [logging.getLogger(name) for name, _ in N.ROUTED_LOGGERS]
+    before = [(logger.level, list(logger.handlers)) for logger in routed]
+    N.route_python_logs(out)
+    try:
+        core = logging.getLogger("robust_backend.core.graph")
+        core.error("solver fault: %s [solver_error]", "update failed")
+        core.warning("batch step of %d factors: %s", 12, "fell back")
+        core.info("final restart from odometry: kept")  # below the Backend's level
+        logging.getLogger("robust_backend.robust.consensus").info("covariances look too small")
+    finally:
+        for logger, (level, handlers) in zip(routed, before):
+            logger.setLevel(level)
+            logger.handlers[:] = handlers
+    assert out.lines == [("warning", "batch step of 12 factors: fell back"), ("info", "covariances look too small")]

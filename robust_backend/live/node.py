@@ -111,9 +111,15 @@ class Inbox:
         return len(self._items)
 
 
+#: The Backend's own line for a solver fault (core.graph._fault); the node reports faults itself.
+FAULT_PREFIX = "solver fault: "
+
+
 class _ModeLogs(logging.Handler):
-    """The robust modes' log records (e.g. consensus's "covariances look too small", rrr's worker
-    fallback) as the node's rclpy log lines, so they reach /rosout: the modes know no rclpy."""
+    """The robust modes' and the Backend's log records (e.g. consensus's "covariances look too
+    small", rrr's worker fallback, a batch step's fallback) as the node's rclpy log lines, so they
+    reach /rosout once: the core knows no rclpy. Solver faults are left out: the node logs each
+    from its UpdateReport (without this they went to stderr twice, Python's and the node's)."""
 
     def __init__(self, logger: Any) -> None:
         super().__init__(logging.INFO)
@@ -122,6 +128,8 @@ class _ModeLogs(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:
             text = record.getMessage()
+            if text.startswith(FAULT_PREFIX):
+                return  # the node logs each fault from its UpdateReport (with whether nothing was lost)
             if record.levelno >= logging.ERROR:
                 self._logger.error(text)
             elif record.levelno >= logging.WARNING:
@@ -130,6 +138,21 @@ class _ModeLogs(logging.Handler):
                 self._logger.info(text)
         except Exception:  # noqa: BLE001  (logging must never raise into a mode)
             self.handleError(record)
+
+
+#: The Python loggers the node routes into its own (the modes' from INFO, the Backend's from WARNING).
+ROUTED_LOGGERS = (("robust_backend.robust", logging.INFO), ("robust_backend.core", logging.WARNING))
+
+
+def route_python_logs(node_logger: Any) -> None:
+    """Send the ROUTED_LOGGERS' records to ``node_logger`` (an rclpy logger), replacing the handler
+    of a node made before in this process."""
+    for name, level in ROUTED_LOGGERS:
+        logger = logging.getLogger(name)
+        for handler in [h for h in logger.handlers if isinstance(h, _ModeLogs)]:
+            logger.removeHandler(handler)
+        logger.addHandler(_ModeLogs(node_logger))
+        logger.setLevel(level)
 
 
 def _descriptor(spec: P.ParamSpec) -> ParameterDescriptor:
@@ -147,11 +170,7 @@ class BackendNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(P.NODE_NAME, **kwargs)
-        modes_logger = logging.getLogger("robust_backend.robust")
-        for handler in [h for h in modes_logger.handlers if isinstance(h, _ModeLogs)]:
-            modes_logger.removeHandler(handler)  # a node made before this one in the process
-        modes_logger.addHandler(_ModeLogs(self.get_logger()))
-        modes_logger.setLevel(logging.INFO)
+        route_python_logs(self.get_logger())
         self.specs = P.node_parameters()
         self.values = self._declare_parameters()
         try:
