@@ -415,3 +415,51 @@ def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
     assert mode._revisit(None) == [0, 1, 2, 3]
     assert [mode._state[i] for i in range(5)] == [State.ACCEPTED] * 4 + [State.REJECTED]
     assert all(mode._state[i] is State.REJECTED for i in range(5, 9))  # the open group's own tests decide it
+
+
+def _closing_world(side: int = 150, run_to: int = 60):
+    """Square laps of ``side`` unit steps (Manhattan's noise and information): a run of loop closures
+    across 35 steps early on (keyframes 40 - 59), then dead reckoning to the end, where one loop
+    closure closes the square onto its start: alone, against a map that stays loose there (Bicocca's
+    6338 -> 1 of the whole run onto its start)."""
+    from square_world import square_laps
+
+    from robust_backend.core.edges import Edge
+    from robust_backend.datasets.base import Dataset, classify
+
+    rng = np.random.default_rng(0)
+    n = 4 * side
+    truth = square_laps(n + 1, side)
+    info, sigmas = np.diag(synthetic.GRID_INFORMATION), [synthetic.GRID_SIGMA] * 3
+    edges = synthetic._odometry_edges(rng, truth, sigmas, info)
+    for newer, older in [(i, i - 35) for i in range(40, run_to)] + [(n, 0)]:
+        z = synthetic._noisy(rng, truth[older].between(truth[newer]), sigmas)
+        edges.append(Edge(older, newer, z, info.copy(), classify(older, newer)))
+    return Dataset("closing", 2, edges, initial=synthetic._chain(n + 1, edges[:n]),
+                   ground_truth=dict(enumerate(truth)))
+
+
+@pytest.mark.parametrize("outliers", [0, 30])
+def test_a_lone_loop_closure_closing_a_loose_map_goes_in_where_the_stream_shows_few_outliers(outliers):
+    """At the end of the stream a lone loop closure that passes the still loose map goes in when the
+    stream has shown LONE_ODDS accepted per rejected loop closure: outlier-free, the square's closing
+    one is taken (before: rejected, 37.9 m); with 30 random outliers beside the 20 true ones the
+    pool waits for its clique as before, and no false one goes in."""
+    from robust_backend.core.edges import EdgeKind
+    from robust_backend.evaluation.run import run_stream
+
+    world = _closing_world()
+    if outliers:
+        world = inject(world, outliers, "random", seed=1)
+    stream = robot_stream(world)
+    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    closing = next(k for k, e in enumerate(loops) if {e.source, e.target} == {0, 600})
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+    taken = {k for k, a in out.accepted.items() if a}
+    assert not taken & set(stream.false_loop_closure_ordinals)
+    if outliers:
+        assert closing not in taken
+    else:
+        clean = run_stream(stream, "gauss", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+        assert closing in taken and len(taken) == len(loops)
+        assert out.result.rmse_m <= 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)

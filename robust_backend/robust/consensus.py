@@ -23,7 +23,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    gather in a pool when their group closes; the pool's consistent set goes in when it is most
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
-   set take the innovation test again against the final map, and go in where it is tight.
+   set take the innovation test again against the final map, and go in where it is tight; then a
+   lone one of the pool that passes where that map is still loose goes in, provisional, when the
+   stream has shown few outliers (``LONE_ODDS`` accepted per rejected).
 7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
    that no accepted one crosses yet form one group, open until a set of it goes in (the one-step
    guess is decided only by it); their cycles go along the map's paths on either side.
@@ -104,6 +106,9 @@ UNKNOWN_STEP_SD = 100.0
 #: A revisit's loose set needs only ``consensus.run_support`` members while the stream has shown at
 #: most this many rejected loop closures per accepted one (_run_support).
 RUN_ODDS = 3.0
+#: At the end of the stream a lone loop closure that passes a still loose map goes in when the stream
+#: has shown at least this many accepted loop closures per rejected one (_lone_final).
+LONE_ODDS = 6.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
 KNOWN_REDUNDANCY = 30
@@ -241,6 +246,7 @@ class ConsensusMode(RobustMode):
         self._step_lengths: List[float] = []  # translation of odometry step k -> k + 1, in order
         self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
+        self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
 
@@ -275,7 +281,7 @@ class ConsensusMode(RobustMode):
         agreed = self._agree(view.estimate, final)
         taken = self._singles(view, final) + self._sets(view, final)
         if final and not (agreed or taken):
-            taken = self._revisit(view)
+            taken = self._revisit(view) or self._lone_final(view)
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -619,6 +625,33 @@ class ConsensusMode(RobustMode):
                 self._accept(index)
             self.stats.by_revisit += len(passed)
             return passed  # one group per round: the next sees the map with it
+        return []
+
+    def _lone_final(self, view: GraphView) -> List[int]:
+        """End of the stream, nothing else to take: a lone loop closure of the pool that passes the
+        innovation test against the final map where that map is still loose (the loop it closes,
+        closed by nothing else, as Bicocca's 6338 -> 1 of the whole run onto its start) goes in,
+        provisional, when the stream has shown at least LONE_ODDS accepted loop closures per
+        rejected one. The map cannot tell such a loop closure from an outlier; the stream's odds
+        can: where outliers are rare, one that fits the loose map is more likely true (Bicocca
+        0.350 - 0.525: 2.5 - 2.8 m -> 0.92 - 1.08, as rrr); where they crowd (Ring, MIT + random)
+        the pool waits for its clique as before. One a round (the next sees the map with it), each
+        member tested once per accepted set."""
+        rejected = len(self._rejected)
+        accepted = sum(1 for state in self._state.values() if state is State.ACCEPTED)
+        if accepted < LONE_ODDS * (rejected + 1):
+            return []
+        for index in list(self._pool):
+            if self._state.get(index) is not State.REJECTED or self._lone_tried.get(index) == self._version:
+                continue
+            self._lone_tried[index] = self._version
+            passed, loose = self._innovation([index], view)
+            if passed and loose:
+                self._group_of[index].provisional = True
+                self._accept(index)
+                del self._pool[index]
+                self.stats.lone += 1
+                return [index]
         return []
 
     def _consistent(self, indices: List[int], gap: bool = False) -> List[int]:
