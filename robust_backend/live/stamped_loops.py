@@ -20,8 +20,8 @@ When a time is not covered yet, the loop closure waits:
   take the newest keyframe where a nearer one was about to come (session 23: 9 of 85 loop
   closures of ``benchmarks/odom_accuracy.py`` went one keyframe early, dcs 0.354 -> 0.439 m).
 A time older than the first keyframe (or than the odometry history kept) can never be covered,
-since odometry only goes forward: refused at once as ``stamp_too_old``. At most ``max_waiting`` wait; beyond, the oldest is refused as
-``stamp_wait_overflow``. Pure Python, no rclpy.
+since odometry only goes forward: refused at once as ``stamp_too_old``. At most ``max_waiting``
+wait; beyond, the oldest is refused as ``stamp_wait_overflow``. Pure Python, no rclpy.
 """
 from __future__ import annotations
 

@@ -634,7 +634,7 @@ class ConsensusMode(RobustMode):
         provisional, when the stream has shown at least LONE_ODDS accepted loop closures per
         rejected one. The map cannot tell such a loop closure from an outlier; the stream's odds
         can: where outliers are rare, one that fits the loose map is more likely true (Bicocca
-        0.350 - 0.525: 2.5 - 2.8 m -> 0.92 - 1.08, as rrr); where they crowd (Ring, MIT + random)
+        0.350 - 0.550: 2.5 - 2.8 m -> 0.92 - 1.08, as rrr); where they crowd (Ring, MIT + random)
         the pool waits for its clique as before. One a round (the next sees the map with it), each
         member tested once per accepted set."""
         rejected = len(self._rejected)
