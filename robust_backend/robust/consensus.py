@@ -236,6 +236,7 @@ class ConsensusMode(RobustMode):
         self._group_noise: List[float] = []  # each measured group's variance factor (_measure_noise)
         self._warned = False
         self._in_graph: set = set()
+        self._accepted = 0  # loop closures whose state is ACCEPTED (kept by _set; _in_graph follows at the next sync)
         self._changed: set = set()
         self._version = 0  # accepted set changes: rejected ones are re-tested
         self._retested = 0
@@ -637,9 +638,7 @@ class ConsensusMode(RobustMode):
         0.350 - 0.550: 2.5 - 2.8 m -> 0.92 - 1.08, as rrr); where they crowd (Ring, MIT + random)
         the pool waits for its clique as before. One a round (the next sees the map with it), each
         member tested once per accepted set."""
-        rejected = len(self._rejected)
-        accepted = sum(1 for state in self._state.values() if state is State.ACCEPTED)
-        if accepted < LONE_ODDS * (rejected + 1):
+        if self._accepted < LONE_ODDS * (len(self._rejected) + 1):
             return []
         for index in list(self._pool):
             if self._state.get(index) is not State.REJECTED or self._lone_tried.get(index) == self._version:
@@ -718,9 +717,7 @@ class ConsensusMode(RobustMode):
         RUN_ODDS rejected loop closures per accepted one (Ring + 1000 group seed 2: four of a false
         group of ten passed the loose ring where all 421 decided so far were rejected, 85 m;
         Bicocca's true runs of 4 - 5 came at odds up to 2.4)."""
-        rejected = len(self._rejected)
-        accepted = sum(1 for state in self._state.values() if state is State.ACCEPTED)
-        if rejected + 1 > RUN_ODDS * (accepted + 1):
+        if len(self._rejected) + 1 > RUN_ODDS * (self._accepted + 1):
             return self.config["consensus.loose_support"]
         return self.config["consensus.run_support"]
 
@@ -914,6 +911,7 @@ class ConsensusMode(RobustMode):
         before = self._state.get(index)
         if before is not state:
             self._state[index] = state
+            self._accepted += (state is State.ACCEPTED) - (before is State.ACCEPTED)
             self._changed.add(index)
             link = self._links[index]
             if (state is State.ACCEPTED or before is State.ACCEPTED) and link.target - link.source > self.reach:
