@@ -142,3 +142,5 @@
       scale_prior_dof: 5.0
       # [ro] consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling
       noise_scale: 1.0
+      # [ro] consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))
+      soften: true

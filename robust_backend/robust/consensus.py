@@ -24,11 +24,15 @@ them). Each update, for the loop closures whose keyframes are folded:
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
    set take the innovation test again against the final map, and go in where it is tight; then a
-   lone one of the pool that passes where that map is still loose goes in, provisional, when the
-   stream has shown few outliers (``LONE_ODDS`` accepted per rejected).
+   lone one (of the pool, or of a group whose consistent set stayed below ``min_support``) that
+   passes where that map is still loose goes in, provisional, when the stream has shown few
+   outliers (``LONE_ODDS`` accepted per rejected).
 7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
    that no accepted one crosses yet form one group, open until a set of it goes in (the one-step
    guess is decided only by it); their cycles go along the map's paths on either side.
+8. **soften**: when nothing is left to decide at the end of the stream, each accepted loop closure
+   whose chi2 at the estimate exceeds its degrees of freedom is put back with GTSAM's Huber
+   kernel (``consensus.soften``): a noisy true one bends the map less; the decisions stay.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -70,6 +74,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.run_support": 4,
     "consensus.scale_prior_dof": 5.0,
     "consensus.noise_scale": 1.0,
+    "consensus.soften": True,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
@@ -82,6 +87,7 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.run_support": "consensus: members one revisit's consistent set needs to pass against a loose map path (loose_support while the stream shows over 3 rejected loop closures per accepted one)",
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
     "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
+    "consensus.soften": "consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))",
 }
 _VALIDATORS = {
     "consensus.quantile": lambda k, v: P.number(k, v, low=0.5, high=1.0, high_open=True),
@@ -93,6 +99,7 @@ _VALIDATORS = {
     "consensus.run_support": lambda k, v: int(P.number(k, v, low=1, high=1000)),
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
     "consensus.noise_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True, high=1e6),
+    "consensus.soften": P.boolean,
 }
 #: A group spans at most this many windows at each end (a longer revisit becomes several groups;
 #: the later ones agree with the estimate once the first is in).
@@ -200,6 +207,7 @@ class Stats:
     lone: int = 0  # loop closures taken as a clique of the lone pool
     revisited: int = 0  # closed groups tested again at the end of the stream
     by_revisit: int = 0  # loop closures taken by those tests
+    softened: int = 0  # accepted loop closures given the Huber kernel at the end (_soften)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
 
 
@@ -246,6 +254,9 @@ class ConsensusMode(RobustMode):
         self._steps: tuple = (0, 1.0)  # (keyframes, median odometry step length)
         self._step_lengths: List[float] = []  # translation of odometry step k -> k + 1, in order
         self._pool: Dict[int, None] = {}  # lone loop closures that passed a loose map (ordered)
+        # rejected members of closed groups whose consistent set stayed below min_support (_lone_final's too)
+        self._short: Dict[int, None] = {}
+        self._soft: Set[int] = set()  # accepted loop closures whose factor has the Huber kernel (_soften)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
@@ -254,6 +265,8 @@ class ConsensusMode(RobustMode):
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
         e = lc.edge
+        if lc.index in self._soft:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof)), noise)
         return [between_factor(e, noise, pose_key(e.source), pose_key(e.target))], gtsam.Values()
 
     def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
@@ -272,8 +285,28 @@ class ConsensusMode(RobustMode):
         while it takes loop closures (each changes the estimate agree uses)."""
         self._sync(view)
         selection = self._step(view, final=True)
+        if selection.empty() and self.config["consensus.soften"]:
+            selection = self._soften(view)
         selection.more = bool(selection.add)
         return selection
+
+    def _soften(self, view: GraphView) -> Selection:
+        """Nothing left to decide: each accepted loop closure whose chi2 at the estimate exceeds its
+        degrees of freedom (what a true one shows on average at the stated noise) is put back with
+        GTSAM's Huber kernel at k = sqrt(dof), so that a noisy true one bends the map less: real
+        front-ends' loop closures scatter beyond their stated covariance (Bicocca's 41 mean 1.654
+        -> 1.62 m). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
+        with honest covariances, docs/consensus.md). Those within keep their Gaussian factor
+        (the benchmark sets' state covariances far above their noise: none there); each
+        round the ones the moved estimate puts beyond, until none."""
+        todo = sorted(i for i in self._in_graph if i not in self._soft)
+        if not todo:
+            return Selection()
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
+        soft = [i for i, c in zip(todo, chi2) if c > self.dof]
+        self._soft.update(soft)
+        self.stats.softened += len(soft)
+        return Selection(add=list(soft), remove=list(soft))  # the same loop closure, its factor with the kernel
 
     # ------------------------------------------------------------------ one step
     def _step(self, view: GraphView, final: bool) -> Selection:
@@ -524,10 +557,15 @@ class ConsensusMode(RobustMode):
         factor's old floor of 0.1 that let 4 random outliers into garage; at 0.01 none)."""
         if LONE_DENSITY * len(self._in_graph) > self.chain.newest():
             closed = []  # a map closed by runs: what is far from its estimate is an outlier
+        support = self.config["consensus.min_support"]
         for g in closed:
             rejected = [i for i in g.members if self._state.get(i) is State.REJECTED]
-            if not rejected or len(g.members) >= self.config["consensus.min_support"]:
-                continue  # a larger group had its set test
+            if not rejected:
+                continue
+            if len(g.members) >= support:  # a larger group had its set test
+                if not g.accepted and len(self._consistent(rejected[-MAX_GROUP:])) < support:
+                    self._short.update(dict.fromkeys(rejected[-MAX_GROUP:]))  # for _lone_final
+                continue
             # at the stated noise until the graph shows its own: the pool only gathers, the clique decides
             passed, loose = self._innovation(rejected, view, None if self._scale_known() else 1.0)
             if not loose and self._scale_known():  # singles' test, for one too far from the estimate at first
@@ -629,18 +667,21 @@ class ConsensusMode(RobustMode):
         return []
 
     def _lone_final(self, view: GraphView) -> List[int]:
-        """End of the stream, nothing else to take: a lone loop closure of the pool that passes the
-        innovation test against the final map where that map is still loose (the loop it closes,
-        closed by nothing else, as Bicocca's 6338 -> 1 of the whole run onto its start) goes in,
+        """End of the stream, nothing else to take: a lone loop closure that passes the innovation
+        test against the final map where that map is still loose (the loop it closes, closed by
+        nothing else, as Bicocca's 6338 -> 1 of the whole run onto its start) goes in,
         provisional, when the stream has shown at least LONE_ODDS accepted loop closures per
         rejected one. The map cannot tell such a loop closure from an outlier; the stream's odds
         can: where outliers are rare, one that fits the loose map is more likely true (Bicocca
         0.350 - 0.550: 2.5 - 2.8 m -> 0.92 - 1.08, as rrr); where they crowd (Ring, MIT + random)
         the pool waits for its clique as before. One a round (the next sees the map with it), each
-        member tested once per accepted set."""
+        member tested once per accepted set. Lone: of the pool, or of a group whose consistent set
+        stayed below ``consensus.min_support`` (Bicocca 0.775 - 0.825's 6252 -> 7919 ..: three
+        whose pairwise cycles fail the bound by one pair, 2.69 -> 2.51 m, as rrr); both gather
+        only where the map is sparse (LONE_DENSITY)."""
         if self._accepted < LONE_ODDS * (len(self._rejected) + 1):
             return []
-        for index in list(self._pool):
+        for index in list(self._pool) + [i for i in self._short if i not in self._pool]:
             if self._state.get(index) is not State.REJECTED or self._lone_tried.get(index) == self._version:
                 continue
             self._lone_tried[index] = self._version
@@ -648,7 +689,7 @@ class ConsensusMode(RobustMode):
             if passed and loose:
                 self._group_of[index].provisional = True
                 self._accept(index)
-                del self._pool[index]
+                self._pool.pop(index, None)
                 self.stats.lone += 1
                 return [index]
         return []
