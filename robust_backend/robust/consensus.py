@@ -295,10 +295,11 @@ class ConsensusMode(RobustMode):
         degrees of freedom (what a true one shows on average at the stated noise) is put back with
         GTSAM's Huber kernel at k = sqrt(dof), so that a noisy true one bends the map less: real
         front-ends' loop closures scatter beyond their stated covariance (Bicocca's 41 mean 1.654
-        -> 1.62 m). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
-        with honest covariances, docs/consensus.md). Those within keep their Gaussian factor
-        (the benchmark sets' state covariances far above their noise: none there); each
-        round the ones the moved estimate puts beyond, until none."""
+        -> 1.631 m). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
+        with honest covariances, docs/consensus.md). Those within keep their Gaussian factor (the
+        benchmark sets state covariances far above their noise: there only an accepted outlier is
+        beyond); each round the ones the moved estimate puts beyond, until none. A live node's
+        idle flush softens too; the variance factor then reads their Huber loss."""
         todo = sorted(i for i in self._in_graph if i not in self._soft)
         if not todo:
             return Selection()
