@@ -14,7 +14,6 @@ from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.robust import State, make_mode
-from robust_backend.robust.base import pose_key
 from robust_backend.robust.pairwise import Link, consistent_set, cycle_chi2, oriented
 from robust_backend.robust.rrr_chain import OdometryChain
 

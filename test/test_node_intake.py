@@ -3,7 +3,6 @@ the edges merged by (stamp, odometry first), each topic's own order kept, bad me
 from __future__ import annotations
 
 import logging
-import time
 import types
 from collections import Counter
 from typing import List
