@@ -28,7 +28,7 @@ import gtsam
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from convergence import poses_of  # noqa: E402
+from convergence import batch_problem, poses_of  # noqa: E402
 
 from robust_backend.core.edges import Edge, EdgeKind  # noqa: E402
 from robust_backend.core.graph import BackendSettings  # noqa: E402
@@ -73,12 +73,7 @@ def _chi2(values: gtsam.Values, e: Edge) -> float:
 def softened(odometry: Sequence[Edge], loops: Sequence[Edge]) -> Dict[str, gtsam.Values]:
     """The Gaussian optimum ("gauss") and each variant's (rounds from it; the odometry start kept
     when its objective is lower, as the Backend's final restart)."""
-    guess = gtsam.Values()
-    pose = gtsam.Pose2()
-    guess.insert(pose_key(odometry[0].source), pose)
-    for e in odometry:
-        pose = pose.compose(e.measurement)
-        guess.insert(pose_key(e.target), pose)
+    guess = batch_problem(list(odometry), 2, BackendSettings().prior_sigma)[1]  # composed along odometry
     solve = lambda g, start: gtsam.LevenbergMarquardtOptimizer(g, start).optimize()  # noqa: E731
     base = solve(_graph(odometry, loops, set(), None), guess)
     out = {"gauss": base}

@@ -497,8 +497,11 @@ def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
     soft = on.mode._soft
     assert off.mode.stats.softened == 0 and on.mode.stats.softened == len(soft) > 20
     factors = on.isam.getFactorsUnsafe()
+    assert all(len(slots) == 1 for slots in on._lc_factor_indices.values())  # replaced, not added beside
     robust = {index for index, slots in on._lc_factor_indices.items()
               if isinstance(factors.at(slots[0]).noiseModel(), gtsam.noiseModel.Robust)}
     assert robust == soft
+    in_graph = sum(1 for k in range(factors.size()) if factors.exists(k))
+    assert in_graph == len(on.odometry) + 1 + len(on._lc_factor_indices)  # the prior, odometry, one per loop closure
     truth = world.ground_truth
     assert position_rmse(on.poses(), truth) < 0.97 * position_rmse(off.poses(), truth)

@@ -873,7 +873,7 @@ class Backend:
                 factor_owner.append(index)
             values.insert(extra)
         remove: List[int] = []
-        for index in selection.remove:
+        for index in selection.remove:  # before the new slots are recorded: an index in both is replaced
             remove.extend(self._lc_factor_indices.pop(index, []))
             self._in_graph.discard(index)
 

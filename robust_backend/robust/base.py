@@ -54,7 +54,9 @@ class LoopClosure:
 
 @dataclass
 class Selection:
-    """What goes into / leaves the graph in one update (by loop-closure index)."""
+    """What goes into / leaves the graph in one update (by loop-closure index). An index in both
+    ``add`` and ``remove`` has its factors replaced by the mode's :meth:`RobustMode.factors` of now
+    (consensus's soften: the same loop closure, its factor with a kernel)."""
 
     add: List[int] = field(default_factory=list)
     remove: List[int] = field(default_factory=list)

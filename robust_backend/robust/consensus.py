@@ -221,6 +221,7 @@ class ConsensusMode(RobustMode):
         self.dof = tangent_dim(dim)
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
+        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof))  # _soften's kernel
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -266,7 +267,7 @@ class ConsensusMode(RobustMode):
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
         e = lc.edge
         if lc.index in self._soft:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof)), noise)
+            noise = gtsam.noiseModel.Robust.Create(self._huber, noise)
         return [between_factor(e, noise, pose_key(e.source), pose_key(e.target))], gtsam.Values()
 
     def decide(self, lc: LoopClosure, estimate: gtsam.Values, in_graph: bool) -> Decision:
