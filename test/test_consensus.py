@@ -505,3 +505,52 @@ def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
     assert in_graph == len(on.odometry) + 1 + len(on._lc_factor_indices)  # the prior, odometry, one per loop closure
     truth = world.ground_truth
     assert position_rmse(on.poses(), truth) < 0.97 * position_rmse(off.poses(), truth)
+
+
+def _glitched_grid(offset: float = 0.8, seed: int = 2):
+    """synthetic_grid with one keyframe's odometry off: the steps into and out of the keyframe that
+    five revisits close onto (68: loop closures to 83, 180, 203, 285, 685) both claim it ``offset``
+    metres along x of its frame, the rest of the odometry as measured. The loop closures are true;
+    the map puts the keyframe elsewhere (Intel's 698)."""
+    from dataclasses import replace
+
+    from robust_backend.core.edges import EdgeKind
+
+    world = synthetic.grid_world(seed=seed)
+    keyframe = 68
+    assert sum(1 for e in world.edges if e.kind is EdgeKind.LOOP_CLOSURE and e.source == keyframe) == 5
+    shift = gtsam.Pose2(offset, 0.0, 0.0)
+
+    def glitch(e):
+        if e.kind is EdgeKind.ODOMETRY and e.target == keyframe:
+            return replace(e, measurement=e.measurement.compose(shift))
+        if e.kind is EdgeKind.ODOMETRY and e.source == keyframe:
+            return replace(e, measurement=shift.inverse().compose(e.measurement))
+        return e
+    return replace(world, edges=[glitch(e) for e in world.edges]), keyframe
+
+
+@pytest.mark.parametrize("outliers", [0, 100])
+def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end(outliers):
+    """At the end of the stream rejected loop closures from different revisits that put one keyframe
+    at the same place go in together: a keyframe whose own odometry is off 0.8 m gets its five loop
+    closures (before: four rejected, the map 0.36 m from the outlier-free optimum there), and the
+    estimate is that of gauss on the outlier-free stream; with 100 random outliers no false one."""
+    from robust_backend.core.edges import EdgeKind
+    from robust_backend.evaluation.run import run_stream
+
+    world, keyframe = _glitched_grid()
+    clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
+    if outliers:
+        world = inject(world, outliers, "random", seed=1)
+    stream = robot_stream(world)
+    false = set(stream.false_loop_closure_ordinals)
+    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    at_keyframe = {k for k, e in enumerate(loops) if keyframe in (e.source, e.target) and k not in false}
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {})
+    taken = {k for k, a in out.accepted.items() if a}
+    assert not taken & false
+    assert at_keyframe <= taken, sorted(at_keyframe - taken)
+    assert out.backend.mode.stats.shared >= 3
+    moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
+    assert moved < 0.01, moved

@@ -33,6 +33,9 @@ them). Each update, for the loop closures whose keyframes are folded:
 8. **soften**: when nothing is left to decide at the end of the stream, each accepted loop closure
    whose chi2 at the estimate exceeds its degrees of freedom is put back with GTSAM's Huber
    kernel (``consensus.soften``): a noisy true one bends the map less; the decisions stay.
+9. **one keyframe**: at the end, rejected loop closures of different groups that put one keyframe at
+   the same place (pairwise cycles through the map's path between their other ends) go in
+   together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -52,7 +55,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Set, 
 import gtsam
 import numpy as np
 
-from ..core.edges import tangent_dim
+from ..core.edges import Pose, tangent_dim
 from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .chi2 import chi2_quantile
@@ -208,6 +211,7 @@ class Stats:
     revisited: int = 0  # closed groups tested again at the end of the stream
     by_revisit: int = 0  # loop closures taken by those tests
     softened: int = 0  # accepted loop closures given the Huber kernel at the end (_soften)
+    shared: int = 0  # loop closures taken at the end as a consistent set at one keyframe (_shared_final)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
 
 
@@ -259,6 +263,7 @@ class ConsensusMode(RobustMode):
         self._short: Dict[int, None] = {}
         self._soft: Set[int] = set()  # accepted loop closures whose factor has the Huber kernel (_soften)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
+        self._shared_tried = -1  # the accepted set's version _shared_final last looked at
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
@@ -317,7 +322,7 @@ class ConsensusMode(RobustMode):
         agreed = self._agree(view.estimate, final)
         taken = self._singles(view, final) + self._sets(view, final)
         if final and not (agreed or taken):
-            taken = self._revisit(view) or self._lone_final(view)
+            taken = self._revisit(view) or self._lone_final(view) or self._shared_final(view)
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -695,6 +700,69 @@ class ConsensusMode(RobustMode):
                 self.stats.lone += 1
                 return [index]
         return []
+
+    def _shared_final(self, view: GraphView) -> List[int]:
+        """End of the stream, nothing else to take: rejected loop closures that share one keyframe,
+        each left out of a revisit that went in (most of its group accepted), nearly agreeing with
+        the estimate (within PLAUSIBLE agree bounds), whose places for that keyframe agree with each
+        other (each pair's cycle through the map's path between their other ends) go in together
+        when ``consensus.min_support`` of them from at least two groups do. Several revisits that
+        put one keyframe at the same place, where the map puts it a little elsewhere, say its own
+        odometry is off (Intel's 75 / 194 / 559 -> 698: each chi2 40 - 49 against the map, 0.08 m
+        and 0.09 rad off, alike to 0.01): the map cannot vouch for them, their agreement can. Random
+        outliers at one keyframe claim the places of their other ends, which lie apart; in groups
+        mostly rejected they are not looked at (grid3D_small + 1000, whose 125 keyframes make two
+        groups of hundreds, 30 % accepted: 255 -> 772 false without that). Once per accepted set;
+        one keyframe a round (the next sees the map with it)."""
+        if self._shared_tried == self._version:
+            return []
+        self._shared_tried = self._version
+        support = self.config["consensus.min_support"]
+        rejected = [i for i in self._rejected if not self._gap_guess(i)]
+        if len(rejected) < support:
+            return []
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in rejected])
+        plausible = PLAUSIBLE * self.agree_bound * self._scale
+        at: Dict[int, List[int]] = {}
+        for index, x in zip(rejected, chi2):
+            group = self._group_of[index]
+            if x <= plausible and 2 * len(group.accepted) > len(group.members):
+                link = self._links[index]
+                at.setdefault(link.source, []).append(index)
+                at.setdefault(link.target, []).append(index)
+        for keyframe in sorted(k for k, members in at.items() if len(members) >= support):
+            members = at[keyframe]
+            if len({self._group_of[i].id for i in members}) < 2:
+                continue  # one revisit's run: its group's set test decided it
+            bound = self.single_bound * self._scale
+            best = consistent_set(members, lambda i, j: self._shared_pair_chi2(keyframe, i, j) <= bound)
+            if len(best) < support or len({self._group_of[i].id for i in best}) < 2:
+                continue
+            for index in best:
+                self._accept(index)
+            self.stats.shared += len(best)
+            return best
+        return []
+
+    def _toward(self, index: int, keyframe: int) -> Tuple[int, Pose, np.ndarray]:
+        """A loop closure as the step from its other end to ``keyframe``: (that end, pose, covariance)."""
+        link = self._links[index]
+        if link.target == keyframe:
+            return link.source, link.measurement, link.covariance
+        ad = link.measurement.AdjointMap()
+        return link.target, link.measurement.inverse(), ad @ link.covariance @ ad.T
+
+    def _shared_pair_chi2(self, keyframe: int, i: int, j: int) -> float:
+        """The cycle chi2 of two loop closures that end at one keyframe: the map's path between their
+        other ends, then one of them, against the other; inf where that path is loose."""
+        a, to_a, cov_a = self._toward(i, keyframe)
+        b, to_b, cov_b = self._toward(j, keyframe)
+        path, path_cov, _ = self.paths.relative(b, a)
+        if self._loose(path_cov):
+            return math.inf
+        predicted, cov = compose((path, path_cov), (to_a, cov_a))
+        error = logmap(to_b.between(predicted))
+        return float(error @ np.linalg.solve(cov + cov_b, error))
 
     def _consistent(self, indices: List[int], gap: bool = False) -> List[int]:
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
