@@ -60,7 +60,7 @@ from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .chi2 import chi2_quantile
 from .map_path import MapPaths
-from .pairwise import Link, compose, oriented, consistent_set, cycle_chi2, logmap, odometry
+from .pairwise import Link, backwards, compose, oriented, consistent_set, cycle_chi2, logmap, odometry
 from .residuals import Residuals
 from .rrr import range_distance
 from .rrr_chain import OdometryChain
@@ -749,8 +749,7 @@ class ConsensusMode(RobustMode):
         link = self._links[index]
         if link.target == keyframe:
             return link.source, link.measurement, link.covariance
-        ad = link.measurement.AdjointMap()
-        return link.target, link.measurement.inverse(), ad @ link.covariance @ ad.T
+        return (link.target, *backwards(link.measurement, link.covariance))
 
     def _shared_pair_chi2(self, keyframe: int, i: int, j: int) -> float:
         """The cycle chi2 of two loop closures that end at one keyframe: the map's path between their

@@ -19,7 +19,7 @@ from typing import Dict, List, Optional, Set, Tuple
 import numpy as np
 
 from ..core.edges import Pose
-from .pairwise import Link, compose, odometry
+from .pairwise import Link, backwards, compose, odometry
 from .rrr_chain import OdometryChain
 
 Step = Tuple[int, int, Optional[int]]  # (from ordinal, to ordinal, group id or None: odometry)
@@ -73,8 +73,7 @@ class MapPaths:
                 if link.source == u:
                     piece = (link.measurement, link.covariance)
                 else:  # travelled backwards: the inverse, its noise moved to its own end
-                    ad = link.measurement.AdjointMap()
-                    piece = (link.measurement.inverse(), ad @ link.covariance @ ad.T)
+                    piece = backwards(link.measurement, link.covariance)
             pose, covariance = compose((pose, covariance), piece)
         return pose, covariance, groups
 

@@ -30,13 +30,19 @@ class Link:
     covariance: np.ndarray
 
 
+def backwards(measurement: Pose, covariance: np.ndarray) -> Tuple[Pose, np.ndarray]:
+    """A step travelled the other way: the inverse measurement, its (right-hand) noise moved to the
+    other end."""
+    ad = measurement.AdjointMap()
+    return measurement.inverse(), ad @ covariance @ ad.T
+
+
 def oriented(link: Link) -> Link:
     """The link from its older keyframe to its newer one (the inverse measurement, its noise moved
     to the other end), so that two links of one revisit pair end with end in a cycle."""
     if link.source <= link.target:
         return link
-    ad = link.measurement.AdjointMap()
-    return Link(link.target, link.source, link.measurement.inverse(), ad @ link.covariance @ ad.T)
+    return Link(link.target, link.source, *backwards(link.measurement, link.covariance))
 
 
 def logmap(pose: Pose) -> np.ndarray:
