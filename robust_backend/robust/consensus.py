@@ -55,7 +55,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Set, 
 import gtsam
 import numpy as np
 
-from ..core.edges import Pose, tangent_dim
+from ..core.edges import tangent_dim
 from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .chi2 import chi2_quantile
@@ -744,24 +744,17 @@ class ConsensusMode(RobustMode):
             return best
         return []
 
-    def _toward(self, index: int, keyframe: int) -> Tuple[int, Pose, np.ndarray]:
-        """A loop closure as the step from its other end to ``keyframe``: (that end, pose, covariance)."""
+    def _toward(self, index: int, keyframe: int) -> Link:
+        """A loop closure as the step from its other end to ``keyframe``."""
         link = self._links[index]
         if link.target == keyframe:
-            return link.source, link.measurement, link.covariance
-        return (link.target, *backwards(link.measurement, link.covariance))
+            return link
+        return Link(link.target, keyframe, *backwards(link.measurement, link.covariance))
 
     def _shared_pair_chi2(self, keyframe: int, i: int, j: int) -> float:
         """The cycle chi2 of two loop closures that end at one keyframe: the map's path between their
-        other ends, then one of them, against the other; inf where that path is loose."""
-        a, to_a, cov_a = self._toward(i, keyframe)
-        b, to_b, cov_b = self._toward(j, keyframe)
-        path, path_cov, _ = self.paths.relative(b, a)
-        if self._loose(path_cov):
-            return math.inf
-        predicted, cov = compose((path, path_cov), (to_a, cov_a))
-        error = logmap(to_b.between(predicted))
-        return float(error @ np.linalg.solve(cov + cov_b, error))
+        other ends, then one of them, against the other (the path at the shared end is empty)."""
+        return self._path_pair_chi2(self._toward(i, keyframe), self._toward(j, keyframe))
 
     def _consistent(self, indices: List[int], gap: bool = False) -> List[int]:
         """The largest mutually consistent subset (each pair's cycle test done once; the links of a
@@ -773,10 +766,14 @@ class ConsensusMode(RobustMode):
         return consistent_set(indices, lambda i, j: pair(i, j) <= self.single_bound * self._scale)
 
     def _gap_pair_chi2(self, i: int, j: int) -> float:
-        """The cycle chi2 of two loop closures across a gap, each side along the map's path; inf
-        where either path is loose (the map cannot tell: a random outlier passed along 7-8 m paths
-        of the synthetic ring + 100 with a message lost, and the gap group took it, 29.6 m)."""
-        c1, c2 = self._links[i], self._links[j]
+        """The cycle chi2 of two loop closures across a gap, each side along the map's path."""
+        return self._path_pair_chi2(self._links[i], self._links[j])
+
+    def _path_pair_chi2(self, c1: Link, c2: Link) -> float:
+        """The cycle chi2 of two links closed by the map's paths between their sources and between
+        their targets; inf where either path is loose (the map cannot tell: a random outlier passed
+        along 7-8 m paths of the synthetic ring + 100 with a message lost, and the gap group took
+        it, 29.6 m)."""
         start, start_cov, _ = self.paths.relative(c2.source, c1.source)
         end, end_cov, _ = self.paths.relative(c1.target, c2.target)
         if self._loose(start_cov) or self._loose(end_cov):
