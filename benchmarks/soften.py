@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import replace
 from typing import Callable, Dict, List, Sequence, Set, Tuple
 
 import gtsam
@@ -88,28 +87,12 @@ def softened(odometry: Sequence[Edge], loops: Sequence[Edge]) -> Dict[str, gtsam
     return out
 
 
-def _world(kind: str, seed: int):
-    information = 1.0 / synthetic.GRID_SIGMA ** 2
-    world = synthetic.grid_world(seed=seed, information=(information,) * 3)
-    rng = np.random.default_rng(seed + 7)
-    edges = []
-    for e in world.edges:
-        if e.kind is EdgeKind.LOOP_CLOSURE and kind != "honest" and rng.random() < 0.2:
-            if kind == "heavy":
-                truth = world.ground_truth[e.source].between(world.ground_truth[e.target])
-                e = replace(e, measurement=synthetic._noisy(rng, truth, [5 * synthetic.GRID_SIGMA] * 3))
-            else:
-                e = replace(e, measurement=e.measurement.compose(gtsam.Pose2(3 * synthetic.GRID_SIGMA, 0, 0)))
-        edges.append(e)
-    return replace(world, edges=edges)
-
-
 def worlds(seeds: int) -> Dict:
     out: Dict = {}
     for kind in ("honest", "heavy", "biased"):
         ratios: Dict[str, List[float]] = {name: [] for name in VARIANTS}
         for seed in range(seeds):
-            world = _world(kind, seed)
+            world = synthetic.honest_grid_world(seed, "none" if kind == "honest" else kind)
             odometry = [e for e in world.edges if e.kind is EdgeKind.ODOMETRY]
             loops = [e for e in world.edges if e.kind is EdgeKind.LOOP_CLOSURE]
             solved = softened(odometry, loops)

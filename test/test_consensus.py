@@ -464,28 +464,11 @@ def test_a_lone_loop_closure_closing_a_loose_map_goes_in_where_the_stream_shows_
         assert out.result.rmse_m <= 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
 
 
-def _biased_grid(share: float = 0.2, offset_sd: float = 3.0, seed: int = 2):
-    """synthetic_grid with honest covariances (stated = the noise) and a share of its loop closures
-    off by ``offset_sd`` standard deviations along x of their own frame: true loop closures that
-    scatter beyond their covariance, as a real front-end's do, yet agree with the map."""
-    from dataclasses import replace
-
-    from robust_backend.core.edges import EdgeKind
-
-    information = 1.0 / synthetic.GRID_SIGMA ** 2
-    world = synthetic.grid_world(seed=seed, information=(information,) * 3)
-    rng = np.random.default_rng(seed + 7)
-    shift = gtsam.Pose2(offset_sd * synthetic.GRID_SIGMA, 0.0, 0.0)
-    edges = [replace(e, measurement=e.measurement.compose(shift))
-             if e.kind is EdgeKind.LOOP_CLOSURE and rng.random() < share else e for e in world.edges]
-    return replace(world, edges=edges)
-
-
 def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
     """At the end of the stream each accepted loop closure whose chi2 exceeds its degrees of freedom
     is put back with a Huber kernel: the same decisions, those factors (only those) robust in
     iSAM2, and the map nearer the truth than with every accepted one Gaussian (0.212 -> 0.199 m)."""
-    world = _biased_grid()
+    world = synthetic.honest_grid_world(seed=2, scatter="biased")  # 20 % of the loop closures off by 3 sd
     stream = robot_stream(world)
     runs = {}
     for soften in (False, True):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from robust_backend.datasets.base import Dataset, classify
-from robust_backend.datasets.synthetic import SYNTHETIC_NAMES, generate, grid_world, ring_world
+from robust_backend.datasets.synthetic import GRID_SIGMA, SYNTHETIC_NAMES, generate, grid_world, honest_grid_world, ring_world
 from robust_backend.core.edges import Pose, pose_vector, pose_xy
 
 
@@ -139,3 +139,20 @@ def test_generate_by_name() -> None:
     assert fingerprint(generate("synthetic_grid", 3)) == fingerprint(grid_world(seed=3))
     with pytest.raises(ValueError):
         generate("manhattan")
+
+
+def test_honest_grid_states_its_noise_and_scatters_only_the_share_asked():
+    """honest_grid_world: every edge's information is 1 / noise variance; "biased" moves about a
+    fifth of the loop closures by exactly 3 sd along x of their frame and nothing else; a wrong
+    scatter name is a clear error."""
+    plain, biased = honest_grid_world(seed=1), honest_grid_world(seed=1, scatter="biased")
+    assert all(np.allclose(np.diag(e.information), 1.0 / GRID_SIGMA ** 2) for e in plain.edges)
+    moved = [(a, b) for a, b in zip(plain.edges, biased.edges) if not a.measurement.equals(b.measurement, 0.0)]
+    loops = sum(1 for e in plain.edges if e.source + 1 != e.target)
+    assert 0.1 * loops < len(moved) < 0.3 * loops
+    for a, b in moved:
+        assert a.source + 1 != a.target  # a loop closure, never odometry
+        step = a.measurement.between(b.measurement)
+        assert step.x() == pytest.approx(3 * GRID_SIGMA) and abs(step.y()) < 1e-12 and abs(step.theta()) < 1e-12
+    with pytest.raises(ValueError, match="scatter is none, heavy or biased"):
+        honest_grid_world(scatter="wide")

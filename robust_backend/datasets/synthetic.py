@@ -20,6 +20,7 @@ order (x, y, theta).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Callable, Dict, List, Sequence, Tuple
 
 import gtsam
@@ -208,6 +209,29 @@ def grid_world(
         ground_truth_in_graph_frame=True,
     )
 
+
+
+def honest_grid_world(seed: int = 0, scatter: str = "none", share: float = 0.2) -> Dataset:
+    """:func:`grid_world` whose stated covariances are its noise (honest, where the benchmark sets
+    state about 40 times it), with ``share`` of its loop closures scattered beyond that noise, as a
+    real front-end's are: ``"heavy"`` 5x noisier, ``"biased"`` off by 3 sd along x of their frame
+    (``"none"``: all as measured). For what a kernel costs a user whose covariances are right
+    (benchmarks/soften.py, test_consensus's soften test)."""
+    if scatter not in ("none", "heavy", "biased"):
+        raise ValueError(f"scatter is none, heavy or biased, got {scatter!r}")
+    information = 1.0 / GRID_SIGMA ** 2
+    world = grid_world(seed=seed, information=(information,) * 3)
+    rng = np.random.default_rng(seed + 7)
+    edges = []
+    for e in world.edges:
+        if e.kind is EdgeKind.LOOP_CLOSURE and scatter != "none" and rng.random() < share:
+            if scatter == "heavy":
+                truth = world.ground_truth[e.source].between(world.ground_truth[e.target])
+                e = replace(e, measurement=_noisy(rng, truth, [5 * GRID_SIGMA] * 3))
+            else:
+                e = replace(e, measurement=e.measurement.compose(gtsam.Pose2(3 * GRID_SIGMA, 0.0, 0.0)))
+        edges.append(e)
+    return replace(world, edges=edges)
 
 _GENERATORS: Dict[str, Callable[[int], Dataset]] = {
     "synthetic_ring": lambda seed: ring_world(seed=seed),
