@@ -537,3 +537,119 @@ def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end
     assert out.backend.mode.stats.shared >= 3
     moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
     assert moved < 0.01, moved
+
+
+def _sparse_run_world(backwards: bool, side: int = 150, every: int = 15):
+    """Square laps of ``side`` unit steps (Manhattan's noise and information): a second lap closing
+    densely onto the first along side 1, then a third lap, driven the same way (``backwards`` False)
+    or back the other way, closing onto the second with a loop closure only every ``every``
+    keyframes (steps 200 - 560 of it): each alone in its group, closing a loop of 400 - 1120 steps
+    where the map is loose (ais2klinik's 7765 -> 13777, 7755 -> 13787 ..)."""
+    from square_world import square_laps
+
+    from robust_backend.core.edges import Edge
+    from robust_backend.datasets.base import Dataset, classify
+
+    rng = np.random.default_rng(0)
+    lap = 4 * side
+    truth = square_laps((2 if backwards else 3) * lap + 1, side)
+    if backwards:  # turned round at the end of lap 2: each pose where lap 2's was, facing the other way
+        truth += [gtsam.Pose2(p.x(), p.y(), p.theta() + np.pi) for p in truth[2 * lap - 1:lap - 1:-1]]
+    info, sigmas = np.diag(synthetic.GRID_INFORMATION), [synthetic.GRID_SIGMA] * 3
+    edges = synthetic._odometry_edges(rng, truth, sigmas, info)
+    sparse = [(2 * lap - m if backwards else lap + m, 2 * lap + m) for m in range(200, 561, every)]
+    for older, newer in [(j, lap + j) for j in range(side)] + sparse:
+        z = synthetic._noisy(rng, truth[older].between(truth[newer]), sigmas)
+        edges.append(Edge(older, newer, z, info.copy(), classify(older, newer)))
+    n = len(truth) - 1
+    return Dataset("sparse_run", 2, edges, initial=synthetic._chain(n + 1, edges[:n]),
+                   ground_truth=dict(enumerate(truth))), len(sparse)
+
+
+@pytest.mark.parametrize("outliers", [0, 30])
+@pytest.mark.parametrize("backwards", [False, True])
+def test_a_revisit_whose_loop_closures_come_sparse_goes_in_as_a_run_at_the_end(backwards, outliers):
+    """At the end of the stream rejected loop closures each alone in its group that follow one
+    another at one span (a stretch travelled again) or one sum (travelled back) go in as one
+    revisit's set: a revisit closing a loose loop with a loop closure every 15 keyframes (before:
+    each expired alone, none of 25 taken, the map 103 / 166 m from gauss's) is taken whole, and the
+    estimate is that of gauss on the outlier-free stream; with 30 random outliers no false one."""
+    from robust_backend.core.edges import EdgeKind
+    from robust_backend.evaluation.run import run_stream
+
+    world, count = _sparse_run_world(backwards)
+    clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
+    if outliers:
+        world = inject(world, outliers, "random", seed=1)
+    stream = robot_stream(world)
+    false = set(stream.false_loop_closure_ordinals)
+    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    sparse = {k for k, e in enumerate(loops) if k not in false and max(e.source, e.target) > 1200}
+    assert len(sparse) == count
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {})
+    taken = {k for k, a in out.accepted.items() if a}
+    assert not taken & false
+    assert sparse <= taken, sorted(sparse - taken)
+    assert out.backend.mode.stats.runs >= 3
+    moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
+    assert moved < 0.01, moved
+
+
+def test_lone_rejected_loop_closures_chain_into_runs_by_span_or_by_sum():
+    """The end's runs (:meth:`ConsensusMode._lone_runs`): rejected revisits each alone in its group
+    chain while both ends stay within RUN_GAP of the last one's at one span (travelled the same
+    way) or one sum (travelled back); one of another span and sum, short loops (where local
+    outliers are) and the members of a group that had its set test are in no run."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.consensus import RUN_GAP, Group
+
+    mode = _mode_on_a_chain()
+    info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
+    for k in range(79, 300):
+        mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    ends = {0: (10, 100), 1: (25, 115), 2: (40, 131),  # one span, 15 keyframes apart
+            3: (200, 250), 4: (186, 265), 5: (170, 279),  # one sum, travelled back
+            6: (60, 290),  # alone
+            7: (150, 160), 8: (156, 165)}  # short loops
+    for index, (a, b) in ends.items():
+        group = Group(len(mode._groups), [], [a, a], [b, b])
+        mode._groups.append(group)
+        _member(mode, index, a, b, 0.0, group)
+    big = Group(len(mode._groups), [], [40, 40], [135, 135])
+    mode._groups.append(big)
+    for index in (9, 10, 11):
+        _member(mode, index, 41 + index, 136 + index, 0.0, big)
+    for index in range(12):
+        mode._reject(index)
+    assert 15 < RUN_GAP
+    runs = sorted(sorted(run) for run in mode._lone_runs())
+    assert runs == [[0, 1, 2], [3, 4, 5], [6]], runs
+
+
+def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
+    """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
+    PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and
+    goes in where the final map is tight; one far beyond is not tested (ais2klinik: 28 that
+    expired alone against a loose map went in, 60 -> 32 true rejected)."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView, LoopClosure
+
+    mode = _mode_on_a_chain()
+    estimate = gtsam.Values()
+    for k in range(80):
+        estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
+    info = np.diag([1 / 0.01 ** 2] * 3)
+    for index, offset in ((0, 0.1), (1, 1.0)):  # chi2 100: beyond agree (45), within PLAUSIBLE; chi2 1e4
+        mode._add(LoopClosure(index, Edge(10, 60, gtsam.Pose2(50.0, offset, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+        mode._reject(index)
+    view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
+    tested, loose = [], [True]
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+                                                                               or (list(members), loose[0])))
+    assert mode._singles_final(view) == [] and tested == [[0]]  # the final map is loose there
+    assert mode._singles_final(view) == [] and len(tested) == 1  # the same accepted set: not again
+    mode._version += 1
+    loose[0] = False
+    assert mode._singles_final(view) == [0]
+    assert mode._state[0] is State.ACCEPTED and mode._state[1] is State.REJECTED
+    assert mode.stats.final_singles == 1

@@ -36,6 +36,11 @@ them). Each update, for the loop closures whose keyframes are folded:
 9. **one keyframe**: at the end, rejected loop closures of different groups that put one keyframe at
    the same place (pairwise cycles through the map's path between their other ends) go in
    together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
+10. **alone again**: at the end, a rejected loop closure near the estimate takes the singles' test
+   again against the final map (a revisit expired alone against a map later loops tightened).
+11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
+   at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
+   set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -122,6 +127,9 @@ LONE_ODDS = 6.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
 KNOWN_REDUNDANCY = 30
+#: A sparse run (_runs_final) goes on while each loop closure's ends lie within this many keyframes of
+#: the last one's (ais2klinik's come every 14 - 56).
+RUN_GAP = 60
 #: A short loop waits for the noise at most this many windows after its newer keyframe.
 WAIT_WINDOWS = 10
 #: The variance factor's lower bound (a graph of few, exact loop closures shows almost none). At 0.1
@@ -212,6 +220,8 @@ class Stats:
     by_revisit: int = 0  # loop closures taken by those tests
     softened: int = 0  # accepted loop closures given the Huber kernel at the end (_soften)
     shared: int = 0  # loop closures taken at the end as a consistent set at one keyframe (_shared_final)
+    final_singles: int = 0  # rejected loop closures taken alone at the end against a tight final map (_singles_final)
+    runs: int = 0  # loop closures taken at the end as a sparse run of lone ones (_runs_final)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
 
 
@@ -265,6 +275,8 @@ class ConsensusMode(RobustMode):
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
         self._shared_tried = -1  # the accepted set's version _shared_final last looked at
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
+        self._singles_tried = -1  # the accepted set's version _singles_final last looked at
+        self._runs_tried = -1  # the accepted set's version _runs_final last looked at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
 
@@ -322,7 +334,8 @@ class ConsensusMode(RobustMode):
         agreed = self._agree(view.estimate, final)
         taken = self._singles(view, final) + self._sets(view, final)
         if final and not (agreed or taken):
-            taken = self._revisit(view) or self._lone_final(view) or self._shared_final(view)
+            taken = (self._revisit(view) or self._singles_final(view) or self._runs_final(view)
+                     or self._lone_final(view) or self._shared_final(view))
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -672,6 +685,99 @@ class ConsensusMode(RobustMode):
             self.stats.by_revisit += len(passed)
             return passed  # one group per round: the next sees the map with it
         return []
+
+    def _singles_final(self, view: GraphView) -> List[int]:
+        """End of the stream, no group left to revisit: rejected loop closures the final estimate
+        nearly agrees with (within PLAUSIBLE agree bounds) take the singles' innovation test again,
+        once per accepted set, and go in where the final map is tight. The test singles made once,
+        while pending, against the map of then; a loop closure alone in its group (ais2klinik's
+        sparse runs, a keyframe every 14 - 28) expired against a map the later loops tightened."""
+        if self._singles_tried == self._version:
+            return []
+        self._singles_tried = self._version
+        todo = [i for i in self._rejected if not self._gap_guess(i)]
+        if not todo:
+            return []
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
+        plausible = PLAUSIBLE * self.agree_bound * self._scale
+        taken = []
+        for index, x in zip(todo, chi2):
+            if x > plausible:
+                continue
+            passed, loose = self._innovation([index], view)
+            if passed and not loose:
+                self._accept(index)
+                taken.append(index)
+        self.stats.final_singles += len(taken)
+        return taken
+
+    def _runs_final(self, view: GraphView) -> List[int]:
+        """End of the stream: rejected revisits each alone in its group (fewer than
+        ``consensus.min_support`` members: no set test ever saw them) that follow one another as a
+        run, each end within RUN_GAP keyframes of the last one's, at one span (newer - older, a
+        stretch travelled again the same way) or one sum (newer + older, travelled backwards),
+        within ``consensus.window``; the run's consistent set goes in as one revisit's would
+        (:meth:`_map_test`'s support: ``run_support`` where the map is loose, provisional), each
+        member tested with its own marginal (a run's loops differ in length: 400 - 1180 steps). A
+        revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
+        7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
+        One run a round, the runs built once per accepted set."""
+        if self._runs_tried == self._version:
+            return []
+        self._runs_tried = self._version
+        support = self.config["consensus.min_support"]
+        for run in self._lone_runs():
+            if len(run) < support:
+                continue
+            best = self._consistent(run[-MAX_GROUP:])
+            if len(best) < support:
+                continue
+            tests = {i: self._innovation([i], view) for i in best}  # a marginal each: a run is long
+            passed = [i for i in best if tests[i][0]]
+            tight = not any(tests[i][1] for i in passed) and self._scale_known()
+            if len(passed) < (support if tight else self._run_support()):
+                continue
+            first = self._links[passed[0]]
+            group = Group(len(self._groups), [], [first.source] * 2, [first.target] * 2, provisional=not tight)
+            self._groups.append(group)
+            for index in passed:  # the run becomes one group (its audit, its conflicts)
+                self._group_of[index].members.remove(index)
+                group.take(self._links[index].source, self._links[index].target, index)
+                self._group_of[index] = group
+            for index in passed:
+                self._accept(index)
+            self.stats.runs += len(passed)
+            return passed
+        return []
+
+    def _lone_runs(self) -> List[List[int]]:
+        """The rejected revisits (spanning more than 2 windows: short loops are where local outliers
+        are) alone in their groups, chained into runs (:meth:`_runs_final`) in the order of their
+        newer ends, each joining the first run it continues."""
+        support = self.config["consensus.min_support"]
+        window = self.config["consensus.window"]
+        lone = sorted((i for i in self._rejected
+                       if self._group_of[i].gap is None and len(self._group_of[i].members) < support
+                       and not self._group_of[i].accepted and self._links[i].target - self._links[i].source > self.reach),
+                      key=lambda i: (self._links[i].target, self._links[i].source))
+        runs: List[List[int]] = []
+        ways: List[Optional[int]] = []  # +1: one span, -1: one sum, None: one member so far
+        for index in lone:
+            link = self._links[index]
+            for k, run in enumerate(runs):
+                last = self._links[run[-1]]
+                if not 0 <= link.target - last.target <= RUN_GAP or abs(link.source - last.source) > RUN_GAP:
+                    continue
+                forward = abs((link.target - link.source) - (last.target - last.source)) <= window
+                backward = abs((link.target + link.source) - (last.target + last.source)) <= window
+                if (ways[k] != -1 and forward) or (ways[k] != 1 and backward):
+                    run.append(index)
+                    ways[k] = ways[k] or (1 if forward else -1)
+                    break
+            else:
+                runs.append([index])
+                ways.append(None)
+        return runs
 
     def _lone_final(self, view: GraphView) -> List[int]:
         """End of the stream, nothing else to take: a lone loop closure that passes the innovation
