@@ -513,6 +513,17 @@ def _glitched_grid(offset: float = 0.8, seed: int = 2):
     return replace(world, edges=[glitch(e) for e in world.edges]), keyframe
 
 
+
+def _consensus_beside(clean, stream):
+    """consensus over ``stream``: its run, the stream ordinals of the loop closures it accepted, and
+    how far (m) its estimate lies from ``clean``'s (gauss on the outlier-free stream) at most."""
+    from robust_backend.evaluation.run import run_stream
+
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {})
+    taken = {k for k, a in out.accepted.items() if a}
+    moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
+    return out, taken, moved
+
 @pytest.mark.parametrize("outliers", [0, 100])
 def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end(outliers):
     """At the end of the stream rejected loop closures from different revisits that put one keyframe
@@ -530,14 +541,41 @@ def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end
     false = set(stream.false_loop_closure_ordinals)
     loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
     at_keyframe = {k for k, e in enumerate(loops) if keyframe in (e.source, e.target) and k not in false}
-    out = run_stream(stream, "consensus", BackendSettings(dim=2), {})
-    taken = {k for k, a in out.accepted.items() if a}
+    out, taken, moved = _consensus_beside(clean, stream)
     assert not taken & false
     assert at_keyframe <= taken, sorted(at_keyframe - taken)
     assert out.backend.mode.stats.shared >= 3
-    moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
     assert moved < 0.01, moved
 
+
+def test_revisits_agreeing_on_a_keyframe_go_in_though_outliers_crowd_their_groups():
+    """As above, with three false loop closures beside each of the keyframe's five (ends one to three
+    keyframes on, metres off): they join the revisits' groups, which then hold more rejected than
+    accepted (before: only 1 of the 5 went in, the map 0.36 m off); counting only the members near
+    the estimate, all five go in and the estimate is gauss's on the outlier-free stream (Intel +
+    200 % seed 5: x1.241 -> x1.008)."""
+    from dataclasses import replace
+
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.datasets.base import classify
+    from robust_backend.evaluation.run import run_stream
+
+    world, keyframe = _glitched_grid()
+    clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
+    revisits = [e for e in world.edges if e.kind is EdgeKind.LOOP_CLOSURE and keyframe in (e.source, e.target)]
+    crowd = {(e.source + j, e.target + j) for e in revisits for j in (1, 2, 3)}
+    info = revisits[0].information
+    world = replace(world, edges=world.edges + [Edge(a, b, gtsam.Pose2(3.0, -2.0, 0.5), info.copy(), classify(a, b))
+                                                 for a, b in sorted(crowd)])  # the places lie within 1 m
+    stream = robot_stream(world)
+    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    false = {k for k, e in enumerate(loops) if (e.source, e.target) in crowd}
+    assert len(false) == 15
+    at_keyframe = {k for k, e in enumerate(loops) if keyframe in (e.source, e.target)}
+    _, taken, moved = _consensus_beside(clean, stream)
+    assert not taken & false
+    assert at_keyframe <= taken, sorted(at_keyframe - taken)
+    assert moved < 0.01, moved
 
 def _sparse_run_world(backwards: bool, side: int = 150, every: int = 15):
     """Square laps of ``side`` unit steps (Manhattan's noise and information): a second lap closing
@@ -586,12 +624,10 @@ def test_a_revisit_whose_loop_closures_come_sparse_goes_in_as_a_run_at_the_end(b
     loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
     sparse = {k for k, e in enumerate(loops) if k not in false and max(e.source, e.target) > 1200}
     assert len(sparse) == count
-    out = run_stream(stream, "consensus", BackendSettings(dim=2), {})
-    taken = {k for k, a in out.accepted.items() if a}
+    out, taken, moved = _consensus_beside(clean, stream)
     assert not taken & false
     assert sparse <= taken, sorted(sparse - taken)
     assert out.backend.mode.stats.runs >= 3
-    moved = max(float(np.hypot(out.poses[k].x() - p.x(), out.poses[k].y() - p.y())) for k, p in clean.poses.items())
     assert moved < 0.01, moved
 
 

@@ -698,16 +698,7 @@ class ConsensusMode(RobustMode):
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
             return []
-        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
-        plausible = PLAUSIBLE * self.agree_bound * self._scale
-        taken = []
-        for index, x in zip(todo, chi2):
-            if x > plausible:
-                continue
-            passed, loose = self._innovation([index], view)
-            if passed and not loose:
-                self._accept(index)
-                taken.append(index)
+        taken = self._alone(todo, view)
         self.stats.final_singles += len(taken)
         return taken
 
@@ -809,17 +800,20 @@ class ConsensusMode(RobustMode):
 
     def _shared_final(self, view: GraphView) -> List[int]:
         """End of the stream, nothing else to take: rejected loop closures that share one keyframe,
-        each left out of a revisit that went in (most of its group accepted), nearly agreeing with
-        the estimate (within PLAUSIBLE agree bounds), whose places for that keyframe agree with each
-        other (each pair's cycle through the map's path between their other ends) go in together
+        each left out of a revisit that went in (most of its group near the estimate accepted),
+        nearly agreeing with the estimate (within PLAUSIBLE agree bounds), whose places for that
+        keyframe agree with each other (each pair's cycle through the map's path between their
+        other ends) go in together
         when ``consensus.min_support`` of them from at least two groups do. Several revisits that
         put one keyframe at the same place, where the map puts it a little elsewhere, say its own
         odometry is off (Intel's 75 / 194 / 559 -> 698: each chi2 40 - 49 against the map, 0.08 m
         and 0.09 rad off, alike to 0.01): the map cannot vouch for them, their agreement can. Random
         outliers at one keyframe claim the places of their other ends, which lie apart; in groups
         mostly rejected they are not looked at (grid3D_small + 1000, whose 125 keyframes make two
-        groups of hundreds, 30 % accepted: 255 -> 772 false without that). Once per accepted set;
-        one keyframe a round (the next sees the map with it)."""
+        groups of hundreds, 30 % accepted: 255 -> 772 false without that). Near the estimate: a
+        group's members within PLAUSIBLE agree bounds, accepted or not (counting all, random
+        outliers that joined a revisit's group diluted it: Intel + 200 % seed 5, 3 of 7 accepted,
+        x1.241). Once per accepted set; one keyframe a round (the next sees the map with it)."""
         if self._shared_tried == self._version:
             return []
         self._shared_tried = self._version
@@ -827,12 +821,14 @@ class ConsensusMode(RobustMode):
         rejected = [i for i in self._rejected if not self._gap_guess(i)]
         if len(rejected) < support:
             return []
-        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in rejected])
+        undecided = rejected + list(self._pending)  # in the end's first round some still wait
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in undecided])
         plausible = PLAUSIBLE * self.agree_bound * self._scale
+        near = {index for index, x in zip(undecided, chi2) if x <= plausible}
         at: Dict[int, List[int]] = {}
-        for index, x in zip(rejected, chi2):
+        for index in rejected:
             group = self._group_of[index]
-            if x <= plausible and 2 * len(group.accepted) > len(group.members):
+            if index in near and len(group.accepted) > sum(1 for i in group.members if i in near):
                 link = self._links[index]
                 at.setdefault(link.source, []).append(index)
                 at.setdefault(link.target, []).append(index)
@@ -972,17 +968,23 @@ class ConsensusMode(RobustMode):
         todo = [i for i in self._pending if i not in self._single_tested and not waits(i) and not self._gap_guess(i)]
         if not todo:
             return []
-        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
+        self._single_tested.update(todo)
+        taken = self._alone(todo, view)
+        self.stats.singles += len(taken)
+        return taken
+
+    def _alone(self, candidates: List[int], view: GraphView) -> List[int]:
+        """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
+        innovation test, each alone, where the map is tight: accepted."""
+        chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
-        for index, x in zip(todo, chi2):
-            self._single_tested.add(index)
+        for index, x in zip(candidates, chi2):
             if x > PLAUSIBLE * self.agree_bound * self._scale:
                 continue
             passed, loose = self._innovation([index], view)
             if passed and not loose:
                 self._accept(index)
                 taken.append(index)
-        self.stats.singles += len(taken)
         return taken
 
     def _step_length(self) -> float:
