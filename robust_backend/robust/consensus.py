@@ -689,9 +689,10 @@ class ConsensusMode(RobustMode):
     def _singles_final(self, view: GraphView) -> List[int]:
         """End of the stream, no group left to revisit: rejected loop closures the final estimate
         nearly agrees with (within PLAUSIBLE agree bounds) take the singles' innovation test again,
-        once per accepted set, and go in where the final map is tight. The test singles made once,
-        while pending, against the map of then; a loop closure alone in its group (ais2klinik's
-        sparse runs, a keyframe every 14 - 28) expired against a map the later loops tightened."""
+        once per accepted set, and go in where the final map is tight. Singles tests a pending one
+        once, against the map of then; one alone in its group expired against a map that later
+        loops tightened (ais2klinik's 4977 -> 5143: chi2 15.4 against an agree bound of 2.3, passing
+        the final map's marginal; 28 such outlier-free)."""
         if self._singles_tried == self._version:
             return []
         self._singles_tried = self._version
@@ -709,7 +710,8 @@ class ConsensusMode(RobustMode):
         stretch travelled again the same way) or one sum (newer + older, travelled backwards),
         within ``consensus.window``; the run's consistent set goes in as one revisit's would
         (:meth:`_map_test`'s support: ``run_support`` where the map is loose, provisional), each
-        member tested with its own marginal (a run's loops differ in length: 400 - 1180 steps). A
+        member tested with its own marginal (a run's loops differ: 400 - 1120 steps in the test's
+        world). A
         revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
@@ -803,8 +805,8 @@ class ConsensusMode(RobustMode):
         each left out of a revisit that went in (most of its group near the estimate accepted),
         nearly agreeing with the estimate (within PLAUSIBLE agree bounds), whose places for that
         keyframe agree with each other (each pair's cycle through the map's path between their
-        other ends) go in together
-        when ``consensus.min_support`` of them from at least two groups do. Several revisits that
+        other ends) go in together when ``consensus.min_support`` of them from at least two groups
+        do. Several revisits that
         put one keyframe at the same place, where the map puts it a little elsewhere, say its own
         odometry is off (Intel's 75 / 194 / 559 -> 698: each chi2 40 - 49 against the map, 0.08 m
         and 0.09 rad off, alike to 0.01): the map cannot vouch for them, their agreement can. Random
