@@ -514,6 +514,14 @@ def _glitched_grid(offset: float = 0.8, seed: int = 2):
 
 
 
+def _stream_of(world):
+    """The world as the robot sends it: the stream, its loop closures in order, the false ones' ordinals."""
+    from robust_backend.core.edges import EdgeKind
+
+    stream = robot_stream(world)
+    return stream, [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE], set(stream.false_loop_closure_ordinals)
+
+
 def _consensus_beside(clean, stream):
     """consensus over ``stream``: its run, the stream ordinals of the loop closures it accepted, and
     how far (m) its estimate lies from ``clean``'s (gauss on the outlier-free stream) at most."""
@@ -530,16 +538,13 @@ def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end
     at the same place go in together: a keyframe whose own odometry is off 0.8 m gets its five loop
     closures (before: four rejected, the map 0.36 m from the outlier-free optimum there), and the
     estimate is that of gauss on the outlier-free stream; with 100 random outliers no false one."""
-    from robust_backend.core.edges import EdgeKind
     from robust_backend.evaluation.run import run_stream
 
     world, keyframe = _glitched_grid()
     clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
     if outliers:
         world = inject(world, outliers, "random", seed=1)
-    stream = robot_stream(world)
-    false = set(stream.false_loop_closure_ordinals)
-    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    stream, loops, false = _stream_of(world)
     at_keyframe = {k for k, e in enumerate(loops) if keyframe in (e.source, e.target) and k not in false}
     out, taken, moved = _consensus_beside(clean, stream)
     assert not taken & false
@@ -612,16 +617,13 @@ def test_a_revisit_whose_loop_closures_come_sparse_goes_in_as_a_run_at_the_end(b
     revisit's set: a revisit closing a loose loop with a loop closure every 15 keyframes (before:
     each expired alone, none of 25 taken, the map 103 / 166 m from gauss's) is taken whole, and the
     estimate is that of gauss on the outlier-free stream; with 30 random outliers no false one."""
-    from robust_backend.core.edges import EdgeKind
     from robust_backend.evaluation.run import run_stream
 
     world, count = _sparse_run_world(backwards)
     clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
     if outliers:
         world = inject(world, outliers, "random", seed=1)
-    stream = robot_stream(world)
-    false = set(stream.false_loop_closure_ordinals)
-    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    stream, loops, false = _stream_of(world)
     sparse = {k for k, e in enumerate(loops) if k not in false and max(e.source, e.target) > 1200}
     assert len(sparse) == count
     out, taken, moved = _consensus_beside(clean, stream)

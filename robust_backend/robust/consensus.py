@@ -273,10 +273,8 @@ class ConsensusMode(RobustMode):
         self._short: Dict[int, None] = {}
         self._soft: Set[int] = set()  # accepted loop closures whose factor has the Huber kernel (_soften)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
-        self._shared_tried = -1  # the accepted set's version _shared_final last looked at
+        self._looked: Dict[str, int] = {}  # end step -> the accepted set's version it last looked at (_first_look)
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
-        self._singles_tried = -1  # the accepted set's version _singles_final last looked at
-        self._runs_tried = -1  # the accepted set's version _runs_final last looked at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
 
@@ -686,6 +684,14 @@ class ConsensusMode(RobustMode):
             return passed  # one group per round: the next sees the map with it
         return []
 
+    def _first_look(self, step: str) -> bool:
+        """Whether an end step (singles, runs, shared) looks at this accepted set for the first time:
+        each looks once per set, what it found wanting stays so until the map changes."""
+        if self._looked.get(step) == self._version:
+            return False
+        self._looked[step] = self._version
+        return True
+
     def _singles_final(self, view: GraphView) -> List[int]:
         """End of the stream, no group left to revisit: rejected loop closures the final estimate
         nearly agrees with (within PLAUSIBLE agree bounds) take the singles' innovation test again,
@@ -693,9 +699,8 @@ class ConsensusMode(RobustMode):
         once, against the map of then; one alone in its group expired against a map that later
         loops tightened (ais2klinik's 4977 -> 5143: chi2 15.4 against an agree bound of 2.3, passing
         the final map's marginal; 28 such outlier-free)."""
-        if self._singles_tried == self._version:
+        if not self._first_look("singles"):
             return []
-        self._singles_tried = self._version
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
             return []
@@ -715,9 +720,8 @@ class ConsensusMode(RobustMode):
         revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
-        if self._runs_tried == self._version:
+        if not self._first_look("runs"):
             return []
-        self._runs_tried = self._version
         support = self.config["consensus.min_support"]
         for run in self._lone_runs():
             if len(run) < support:
@@ -816,9 +820,8 @@ class ConsensusMode(RobustMode):
         group's members within PLAUSIBLE agree bounds, accepted or not (counting all, random
         outliers that joined a revisit's group diluted it: Intel + 200 % seed 5, 3 of 7 accepted,
         x1.241). Once per accepted set; one keyframe a round (the next sees the map with it)."""
-        if self._shared_tried == self._version:
+        if not self._first_look("shared"):
             return []
-        self._shared_tried = self._version
         support = self.config["consensus.min_support"]
         rejected = [i for i in self._rejected if not self._gap_guess(i)]
         if len(rejected) < support:
