@@ -11,10 +11,13 @@ over the outlier-free one's, as item 4's matrix scores). Prints one JSON object 
 
     python benchmarks/consensus_no_truth.py [--sets intel garage csail mit ...] [--mode consensus]
                                             [--outliers 1000 | --rates 0.5 1 2] [--policy random] [--seeds 1]
+                                            [--perfect]
 
 ``--rates`` gives the outliers as a share of the set's true loop closures (item 4's high rates:
 `--sets manhattan intel --rates 0.5 1 2 --seeds 1 2 3 4 5`); the JSON then counts, per set and rate,
-the share of seeds within 5 %.
+the share of seeds within 5 %. ``--perfect`` draws the outliers as exact identities, as the item-4
+sweep (`evaluate --protocol consensus`, `consensus_trace.py`) does; by default they are Vertigo's
+noisy ones (0.3 m, 10 degrees).
 """
 from __future__ import annotations
 
@@ -66,14 +69,15 @@ def _optimum(name: str, data: str | None):
 
 
 def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str | None,
-          rate: float | None = None, params: Dict[str, Any] | None = None) -> Dict[str, Any]:
+          rate: float | None = None, params: Dict[str, Any] | None = None, perfect: bool = False) -> Dict[str, Any]:
     """One set and seed: the optimum (gauss, outlier-free), the mode with outliers, both scored on the
-    clean graph. With ``rate``, the outliers are that share of the set's true loop closures."""
+    clean graph. With ``rate``, the outliers are that share of the set's true loop closures;
+    ``perfect``: exact identities, as the item-4 sweep's (else Vertigo's noisy ones)."""
     dataset, truth, clean, graph, optimum = _optimum(name, data)
     if rate is not None:
         outliers = max(1, round(rate * len(dataset.loop_closures)))
     settings = BackendSettings(dim=dataset.dim)
-    noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, False, seed), outliers, policy, seed, 10)
+    noisy = dataset_input(with_outliers(dataset, outliers, policy, 10, perfect, seed), outliers, policy, seed, 10)
     began = time.perf_counter()
     run = run_stream(noisy.stream, mode, settings, params or {}, ground_truth=truth)
     seconds = time.perf_counter() - began
@@ -83,7 +87,7 @@ def score(name: str, mode: str, outliers: int, policy: str, seed: int, data: str
     false = set(noisy.stream.false_loop_closure_ordinals)
     taken = {k for k, a in run.accepted.items() if a}
     return {"set": dataset.name, "seed": seed, "outliers": outliers, "rate": rate, "poses": len(clean.poses), "optimum_objective": optimum,
-            "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
+            "perfect": perfect, "objective": objective, "objective_ratio": ratio, "within": bool(ratio <= WITHIN),
             "rmse_to_optimum_m": position_rmse(run.poses, clean.poses), "false_accepted": len(taken & false),
             "true_rejected": len(set(run.accepted) - taken - false), "time_s": seconds,
             "gauss_clean_time_s": clean.result.time_s, "params": params or {},
@@ -103,6 +107,8 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--policy", default="random")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--data", default=None, help="data directory (default: ../shared/datasets)")
+    p.add_argument("--perfect", action="store_true",
+                   help="outliers exact identities, as the item-4 sweep draws them (default: Vertigo's noisy ones)")
     p.add_argument("--param", action="append", default=[], help="the mode's parameter KEY=VALUE (e.g. consensus.noise_scale=74)")
     a = p.parse_args(argv)
     params = parse_params(a.param)
@@ -110,7 +116,7 @@ def main(argv: List[str] | None = None) -> int:
     for name in a.sets:
         for rate in a.rates or [None]:
             for seed in a.seeds:
-                r = score(name, a.mode, a.outliers, a.policy, seed, a.data, rate, params)
+                r = score(name, a.mode, a.outliers, a.policy, seed, a.data, rate, params, a.perfect)
                 print(f"{r['set']} {r['outliers']} outliers seed {seed}: objective x{r['objective_ratio']:.3f}, {r['rmse_to_optimum_m']:.3f} m "
                       f"from the optimum, {r['false_accepted']} false accepted, {r['time_s']:.1f} s", file=sys.stderr)
                 results.append(r)

@@ -14,6 +14,7 @@ from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.robust import State, make_mode
+from robust_backend.robust.consensus import LONE_ODDS
 from robust_backend.robust.pairwise import Link, consistent_set, cycle_chi2, oriented
 from robust_backend.robust.rrr_chain import OdometryChain
 
@@ -664,11 +665,44 @@ def test_lone_rejected_loop_closures_chain_into_runs_by_span_or_by_sum():
     assert runs == [[0, 1, 2], [3, 4, 5], [6]], runs
 
 
+@pytest.mark.parametrize("accepted", [0, 4])
+def test_a_loose_run_goes_in_only_while_the_stream_shows_few_rejected_per_accepted(monkeypatch, accepted):
+    """A sparse run that passes a loose map goes in while the stream has shown at most RUN_ODDS
+    rejected loop closures per accepted one, never where outliers crowd it (MIT + 1000 random: six
+    random outliers spanning 349 - 359 keyframes passed each other's long cycles and went in as a
+    run; at its odds a loose set needs ``loose_support``, 6, and they were six)."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView
+    from robust_backend.robust.consensus import RUN_ODDS, Group
+
+    mode = _mode_on_a_chain()
+    info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
+    for k in range(79, 300):
+        mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    for index in range(12):  # one span (100), 15 keyframes apart, mutually consistent
+        group = Group(len(mode._groups), [], [10 + 15 * index] * 2, [110 + 15 * index] * 2)
+        mode._groups.append(group)
+        _member(mode, index, 10 + 15 * index, 110 + 15 * index, 0.0, group)
+        mode._reject(index)
+    mode._accepted = accepted  # as if so many had gone in before
+    assert (len(mode._rejected) + 1 <= RUN_ODDS * (accepted + 1)) == (accepted == 4)
+    assert len(mode._consistent(list(range(12)))) == 12 >= mode.config["consensus.loose_support"]
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (list(members), True))  # a loose map
+    view = GraphView(odometry=[], estimate=gtsam.Values(), loop_closures={}, newest_keyframe=299)
+    taken = mode._runs_final(view)
+    if accepted:
+        assert sorted(taken) == list(range(12)) and mode._group_of[0].provisional
+    else:
+        assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(12))
+
+
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
     """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
     PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and
     goes in where the final map is tight; one far beyond is not tested (ais2klinik: 28 that
-    expired alone against a loose map went in, 60 -> 32 true rejected)."""
+    expired alone against a loose map went in, 60 -> 32 true rejected); none is tested while the
+    stream has shown fewer than LONE_ODDS accepted loop closures per rejected one (MIT + 1000
+    random: five short random outliers went in so)."""
     from robust_backend.core.edges import Edge, EdgeKind
     from robust_backend.robust.base import GraphView, LoopClosure
 
@@ -684,6 +718,9 @@ def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(mon
     tested, loose = [], [True]
     monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
                                                                                or (list(members), loose[0])))
+    assert mode._singles_final(view) == [] and tested == []  # outliers crowd the stream: not tested
+    mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))  # the stream's odds now favour a true one
+    mode._version += 1
     assert mode._singles_final(view) == [] and tested == [[0]]  # the final map is loose there
     assert mode._singles_final(view) == [] and len(tested) == 1  # the same accepted set: not again
     mode._version += 1

@@ -118,11 +118,13 @@ MAX_GROUP = 40
 #: An odometry step whose sd exceeds this (m and rad) in every direction is unknown: the bridge of an
 #: odometry gap (core.gaps.UNKNOWN_SIGMA, 1000 m); loop closures across it form one group (_add).
 UNKNOWN_STEP_SD = 100.0
-#: A revisit's loose set needs only ``consensus.run_support`` members while the stream has shown at
-#: most this many rejected loop closures per accepted one (_run_support).
+#: A revisit's loose set needs only ``consensus.run_support`` members, and a loose sparse run may go in
+#: at all, while the stream has shown at most this many rejected loop closures per accepted one
+#: (_run_odds).
 RUN_ODDS = 3.0
-#: At the end of the stream a lone loop closure that passes a still loose map goes in when the stream
-#: has shown at least this many accepted loop closures per rejected one (_lone_final).
+#: At the end of the stream a lone loop closure that passes a still loose map goes in, and rejected ones
+#: are tested alone again, only when the stream has shown at least this many accepted loop closures
+#: per rejected one (_good_odds).
 LONE_ODDS = 6.0
 #: The variance factor counts as known once the accepted loop closures' redundancy reaches this
 #: many degrees of freedom (10 loop closures in 2D, 5 in 3D); until then short loops wait.
@@ -684,6 +686,14 @@ class ConsensusMode(RobustMode):
             return passed  # one group per round: the next sees the map with it
         return []
 
+    def _good_odds(self) -> bool:
+        """Whether the stream has shown at least LONE_ODDS accepted loop closures per rejected one:
+        the prior the end steps that take a loop closure no group vouches for (alone again, lone at
+        the end) need. Where random outliers crowd the stream, one of them alone passes as easily
+        as a true one (MIT + 1000 random seed 1, perfect identities: five short ones went in alone
+        again, all false)."""
+        return self._accepted >= LONE_ODDS * (len(self._rejected) + 1)
+
     def _first_look(self, step: str) -> bool:
         """Whether an end step (singles, runs, shared) looks at this accepted set for the first time:
         each looks once per set, what it found wanting stays so until the map changes."""
@@ -699,7 +709,7 @@ class ConsensusMode(RobustMode):
         once, against the map of then; one alone in its group expired against a map that later
         loops tightened (ais2klinik's 4977 -> 5143: chi2 15.4 against an agree bound of 2.3, passing
         the final map's marginal; 28 such outlier-free)."""
-        if not self._first_look("singles"):
+        if not self._good_odds() or not self._first_look("singles"):
             return []
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
@@ -716,23 +726,26 @@ class ConsensusMode(RobustMode):
         within ``consensus.window``; the run's consistent set goes in as one revisit's would
         (:meth:`_map_test`'s support: ``run_support`` where the map is loose, provisional), each
         member tested with its own marginal (a run's loops differ: 400 - 1120 steps in the test's
-        world). A
-        revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
+        world). A loose run goes in only while the stream has shown at most RUN_ODDS rejected loop
+        closures per accepted one: where random outliers crowd it, lone ones at one span pass each
+        other's long cycles (MIT + 1000 random: six spanning 349 - 359 keyframes went in as a run).
+        A revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
         if not self._first_look("runs"):
             return []
         support = self.config["consensus.min_support"]
         for run in self._lone_runs():
+            run = run[-MAX_GROUP:]
             if len(run) < support:
                 continue
-            best = self._consistent(run[-MAX_GROUP:])
+            best = self._consistent(run)
             if len(best) < support:
                 continue
             tests = {i: self._innovation([i], view) for i in best}  # a marginal each: a run is long
             passed = [i for i in best if tests[i][0]]
             tight = not any(tests[i][1] for i in passed) and self._scale_known()
-            if len(passed) < (support if tight else self._run_support()):
+            if len(passed) < (support if tight else self._run_support()) or not (tight or self._run_odds()):
                 continue
             first = self._links[passed[0]]
             group = Group(len(self._groups), [], [first.source] * 2, [first.target] * 2, provisional=not tight)
@@ -789,7 +802,7 @@ class ConsensusMode(RobustMode):
         stayed below ``consensus.min_support`` (Bicocca 0.775 - 0.825's 6252 -> 7919 ..: three
         whose pairwise cycles fail the bound by one pair, 2.69 -> 2.51 m, as rrr); both gather
         only where the map is sparse (LONE_DENSITY)."""
-        if self._accepted < LONE_ODDS * (len(self._rejected) + 1):
+        if not self._good_odds():
             return []
         for index in list(self._pool) + [i for i in self._short if i not in self._pool]:
             if self._state.get(index) is not State.REJECTED or self._lone_tried.get(index) == self._version:
@@ -931,9 +944,11 @@ class ConsensusMode(RobustMode):
         RUN_ODDS rejected loop closures per accepted one (Ring + 1000 group seed 2: four of a false
         group of ten passed the loose ring where all 421 decided so far were rejected, 85 m;
         Bicocca's true runs of 4 - 5 came at odds up to 2.4)."""
-        if len(self._rejected) + 1 > RUN_ODDS * (self._accepted + 1):
-            return self.config["consensus.loose_support"]
-        return self.config["consensus.run_support"]
+        return self.config["consensus.run_support"] if self._run_odds() else self.config["consensus.loose_support"]
+
+    def _run_odds(self) -> bool:
+        """Whether the stream has shown at most RUN_ODDS rejected loop closures per accepted one."""
+        return len(self._rejected) + 1 <= RUN_ODDS * (self._accepted + 1)
 
     def _innovation(self, members: List[int], view: GraphView,
                     scale: Optional[float] = None) -> Tuple[List[int], bool]:
