@@ -28,7 +28,7 @@ from robust_backend.robust import make_mode
 from robust_backend.robust.base import State
 from robust_backend.tools.evaluate import parse_params
 
-STEPS = ("_agree", "_singles", "_sets", "_revisit", "_singles_final", "_runs_final", "_lone", "_lone_final", "_shared_final", "_conflict", "_audit", "_expire")
+STEPS = ("_agree", "_singles", "_sets", "_revisit", "_singles_final", "_runs_final", "_lone", "_lone_final", "_pairs_final", "_shared_final", "_conflict", "_audit", "_expire")
 
 
 def _step_of(frames: List[inspect.FrameInfo]) -> str:

@@ -417,11 +417,11 @@ def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
     assert all(mode._state[i] is State.REJECTED for i in range(5, 9))  # the open group's own tests decide it
 
 
-def _closing_world(side: int = 150, run_to: int = 60):
+def _closing_world(side: int = 150, run_to: int = 60, closing: int = 1):
     """Square laps of ``side`` unit steps (Manhattan's noise and information): a run of loop closures
-    across 35 steps early on (keyframes 40 - 59), then dead reckoning to the end, where one loop
-    closure closes the square onto its start: alone, against a map that stays loose there (Bicocca's
-    6338 -> 1 of the whole run onto its start)."""
+    across 35 steps early on (keyframes 40 - 59, or to ``run_to``), then dead reckoning to the end,
+    where ``closing`` loop closures close the square onto its start (n -> 0, n - 1 -> 1, ..): alone,
+    against a map that stays loose there (Bicocca's 6338 -> 1 of the whole run onto its start)."""
     from square_world import square_laps
 
     from robust_backend.core.edges import Edge
@@ -432,7 +432,7 @@ def _closing_world(side: int = 150, run_to: int = 60):
     truth = square_laps(n + 1, side)
     info, sigmas = np.diag(synthetic.GRID_INFORMATION), [synthetic.GRID_SIGMA] * 3
     edges = synthetic._odometry_edges(rng, truth, sigmas, info)
-    for newer, older in [(i, i - 35) for i in range(40, run_to)] + [(n, 0)]:
+    for newer, older in [(i, i - 35) for i in range(40, run_to)] + [(n - k, k) for k in range(closing)]:
         z = synthetic._noisy(rng, truth[older].between(truth[newer]), sigmas)
         edges.append(Edge(older, newer, z, info.copy(), classify(older, newer)))
     return Dataset("closing", 2, edges, initial=synthetic._chain(n + 1, edges[:n]),
@@ -463,6 +463,36 @@ def test_a_lone_loop_closure_closing_a_loose_map_goes_in_where_the_stream_shows_
         clean = run_stream(stream, "gauss", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
         assert closing in taken and len(taken) == len(loops)
         assert out.result.rmse_m <= 1.05 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
+
+
+@pytest.mark.parametrize("closing, outliers", [(2, 0), (2, 5), (1, 0)])
+def test_two_loop_closures_closing_a_loose_loop_in_a_dense_map_go_in_at_the_end(closing, outliers):
+    """At the end of the stream two mutually consistent loop closures of one group (one short of
+    ``consensus.min_support``) that both pass the still loose map go in where the stream has shown
+    LONE_ODDS accepted per rejected loop closure, though the map is dense (a run across 35 steps
+    of 60 loop closures: the lone pool does not gather there): the square closed onto its start
+    (before: both rejected, 20.2 m; now gauss's outlier-free estimate), with 5 random outliers
+    too, none of which goes in. A lone one there stays out (outliers alone are what such a map
+    rejects)."""
+    from robust_backend.core.edges import EdgeKind
+    from robust_backend.evaluation.run import run_stream
+
+    world = _closing_world(run_to=100, closing=closing)
+    clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+    if outliers:
+        world = inject(world, outliers, "random", seed=1)
+    stream = robot_stream(world)
+    false = set(stream.false_loop_closure_ordinals)
+    loops = [e for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE]
+    closers = {k for k, e in enumerate(loops) if k not in false and e.target - e.source > 500}
+    out = run_stream(stream, "consensus", BackendSettings(dim=2), {}, ground_truth=world.ground_truth)
+    taken = {k for k, a in out.accepted.items() if a}
+    assert len(closers) == closing and not taken & false
+    if closing == 1:
+        assert not closers & taken and out.result.rmse_m > 3 * clean.result.rmse_m
+        return
+    assert closers <= taken and out.backend.mode.stats.pairs == 2
+    assert out.result.rmse_m <= 1.01 * clean.result.rmse_m, (out.result.rmse_m, clean.result.rmse_m)
 
 
 def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():

@@ -224,6 +224,7 @@ class Stats:
     shared: int = 0  # loop closures taken at the end as a consistent set at one keyframe (_shared_final)
     final_singles: int = 0  # rejected loop closures taken alone at the end against a tight final map (_singles_final)
     runs: int = 0  # loop closures taken at the end as a sparse run of lone ones (_runs_final)
+    pairs: int = 0  # loop closures taken at the end two by two, a closed group one short of support (_pairs_final)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
 
 
@@ -275,7 +276,7 @@ class ConsensusMode(RobustMode):
         self._short: Dict[int, None] = {}
         self._soft: Set[int] = set()  # accepted loop closures whose factor has the Huber kernel (_soften)
         self._pool_searched: tuple = ()  # the pool a clique was last searched in
-        self._looked: Dict[str, int] = {}  # end step -> the accepted set's version it last looked at (_first_look)
+        self._looked: Dict[str, Tuple[int, int]] = {}  # end step -> (accepted set version, rejected count) it last looked at (_first_look)
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
@@ -302,10 +303,13 @@ class ConsensusMode(RobustMode):
         """End of the stream: every window closes; what no set carries is rejected. Called again
         while it takes loop closures (each changes the estimate agree uses)."""
         self._sync(view)
+        expired_before = len(self._rejected)
         selection = self._step(view, final=True)
         if selection.empty() and self.config["consensus.soften"]:
             selection = self._soften(view)
-        selection.more = bool(selection.add)
+        # another round also when this one's expiry rejected loop closures still pending: the end
+        # steps (9. - 16.) ran before it and have not seen them
+        selection.more = bool(selection.add) or len(self._rejected) > expired_before
         return selection
 
     def _soften(self, view: GraphView) -> Selection:
@@ -335,7 +339,7 @@ class ConsensusMode(RobustMode):
         taken = self._singles(view, final) + self._sets(view, final)
         if final and not (agreed or taken):
             taken = (self._revisit(view) or self._singles_final(view) or self._runs_final(view)
-                     or self._lone_final(view) or self._shared_final(view))
+                     or self._lone_final(view) or self._pairs_final(view) or self._shared_final(view))
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -695,11 +699,14 @@ class ConsensusMode(RobustMode):
         return self._accepted >= LONE_ODDS * (len(self._rejected) + 1)
 
     def _first_look(self, step: str) -> bool:
-        """Whether an end step (singles, runs, shared) looks at this accepted set for the first time:
-        each looks once per set, what it found wanting stays so until the map changes."""
-        if self._looked.get(step) == self._version:
+        """Whether an end step (singles, runs, pairs, shared) looks at this accepted set and these
+        rejected loop closures for the first time: each looks once, what it found wanting stays so
+        until the map changes or more are rejected (the end's first round expires what was still
+        pending after the steps ran)."""
+        seen = (self._version, len(self._rejected))
+        if self._looked.get(step) == seen:
             return False
-        self._looked[step] = self._version
+        self._looked[step] = seen
         return True
 
     def _singles_final(self, view: GraphView) -> List[int]:
@@ -815,6 +822,36 @@ class ConsensusMode(RobustMode):
                 self._pool.pop(index, None)
                 self.stats.lone += 1
                 return [index]
+        return []
+
+    def _pairs_final(self, view: GraphView) -> List[int]:
+        """End of the stream, nothing else to take, at the stream's lone odds: two mutually
+        consistent rejected loop closures of one closed group none of whose members went in (one
+        short of ``consensus.min_support``) that both pass the innovation test against the final
+        map go in, provisional where that map is loose. Where the map is dense, a loop closure alone
+        far from the estimate is taken for an outlier (the lone pool does not gather) and the
+        revisit test needs three; two that agree with each other through a few steps of odometry
+        are rarely random (ais2klinik's 4652 -> 5357 / 4654 -> 5358, chi2 2870 against the estimate
+        of a map loose there, the full graph's objective x48 -> x16 with them). One pair a round."""
+        if not self._good_odds() or not self._first_look("pairs"):
+            return []
+        for g in self._groups:
+            if g in self._open or g.accepted or g.gap is not None:
+                continue
+            rejected = [i for i in g.members if self._state.get(i) is State.REJECTED][-MAX_GROUP:]
+            if len(rejected) < 2:
+                continue
+            best = self._consistent(rejected)
+            if len(best) != 2:  # three or more: the revisit's test (9.)
+                continue
+            passed, loose = self._innovation(best, view)
+            if len(passed) < 2:
+                continue
+            g.provisional = g.provisional or loose
+            for index in passed:
+                self._accept(index)
+            self.stats.pairs += len(passed)
+            return passed
         return []
 
     def _shared_final(self, view: GraphView) -> List[int]:
