@@ -828,11 +828,12 @@ class ConsensusMode(RobustMode):
         """End of the stream, nothing else to take, at the stream's lone odds: two mutually
         consistent rejected loop closures of one closed group none of whose members went in (one
         short of ``consensus.min_support``) that both pass the innovation test against the final
-        map go in, provisional where that map is loose. Where the map is dense, a loop closure alone
-        far from the estimate is taken for an outlier (the lone pool does not gather) and the
-        revisit test needs three; two that agree with each other through a few steps of odometry
-        are rarely random (ais2klinik's 4652 -> 5357 / 4654 -> 5358, chi2 2870 against the estimate
-        of a map loose there, the full graph's objective x48 -> x16 with them). One pair a round."""
+        map go in, provisional where that map is loose (or its noise unknown). Where the map is
+        dense, a loop closure alone far from the estimate is taken for an outlier (the lone pool
+        does not gather) and the revisit test needs three; two that agree with each other through a
+        few steps of odometry are rarely random (ais2klinik's 4652 -> 5357 / 4654 -> 5358, chi2 2870
+        against the estimate of a map loose there, the full graph's objective x48 -> x16 with
+        them). One pair a round."""
         if not self._good_odds() or not self._first_look("pairs"):
             return []
         for g in self._groups:
@@ -847,7 +848,7 @@ class ConsensusMode(RobustMode):
             passed, loose = self._innovation(best, view)
             if len(passed) < 2:
                 continue
-            g.provisional = g.provisional or loose
+            g.provisional = g.provisional or loose or not self._scale_known()  # as _map_test's
             for index in passed:
                 self._accept(index)
             self.stats.pairs += len(passed)
