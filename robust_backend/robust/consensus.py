@@ -752,7 +752,9 @@ class ConsensusMode(RobustMode):
             tests = {i: self._innovation([i], view) for i in best}  # a marginal each: a run is long
             passed = [i for i in best if tests[i][0]]
             tight = not any(tests[i][1] for i in passed) and self._scale_known()
-            if len(passed) < (support if tight else self._run_support()) or not (tight or self._run_odds()):
+            if not (tight or self._run_odds()):  # a loose run only where outliers do not crowd the stream
+                continue
+            if len(passed) < (support if tight else self.config["consensus.run_support"]):
                 continue
             first = self._links[passed[0]]
             group = Group(len(self._groups), [], [first.source] * 2, [first.target] * 2, provisional=not tight)
@@ -836,6 +838,7 @@ class ConsensusMode(RobustMode):
         them). One pair a round."""
         if not self._good_odds() or not self._first_look("pairs"):
             return []
+        support = self.config["consensus.min_support"]
         for g in self._groups:
             if g in self._open or g.accepted or g.gap is not None:
                 continue
@@ -843,7 +846,7 @@ class ConsensusMode(RobustMode):
             if len(rejected) < 2:
                 continue
             best = self._consistent(rejected)
-            if len(best) != 2:  # three or more: the revisit's test (9.)
+            if len(best) != 2 or len(best) >= support:  # a set of min_support: the revisit's test (9.)
                 continue
             passed, loose = self._innovation(best, view)
             if len(passed) < 2:
