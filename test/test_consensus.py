@@ -273,13 +273,13 @@ def test_a_short_loop_beside_a_revisit_is_not_of_its_group():
     assert run.spans == [50, 50]
 
 
-def _mode_on_a_chain():
-    """consensus on a straight chain of 80 keyframes (1 m steps, 0.5 m / 0.01 rad each)."""
+def _mode_on_a_chain(keyframes: int = 80):
+    """consensus on a straight chain of ``keyframes`` keyframes (1 m steps, 0.5 m / 0.01 rad each)."""
     from robust_backend.core.edges import Edge, EdgeKind
 
     mode = make_mode("consensus", 2, {})
     info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
-    for k in range(79):
+    for k in range(keyframes - 1):
         mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
     return mode
 
@@ -669,13 +669,9 @@ def test_lone_rejected_loop_closures_chain_into_runs_by_span_or_by_sum():
     chain while both ends stay within RUN_GAP of the last one's at one span (travelled the same
     way) or one sum (travelled back); one of another span and sum, short loops (where local
     outliers are) and the members of a group that had its set test are in no run."""
-    from robust_backend.core.edges import Edge, EdgeKind
     from robust_backend.robust.consensus import RUN_GAP, Group
 
-    mode = _mode_on_a_chain()
-    info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
-    for k in range(79, 300):
-        mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    mode = _mode_on_a_chain(301)
     ends = {0: (10, 100), 1: (25, 115), 2: (40, 131),  # one span, 15 keyframes apart
             3: (200, 250), 4: (186, 265), 5: (170, 279),  # one sum, travelled back
             6: (60, 290),  # alone
@@ -701,14 +697,10 @@ def test_a_loose_run_goes_in_only_while_the_stream_shows_few_rejected_per_accept
     rejected loop closures per accepted one, never where outliers crowd it (MIT + 1000 random: six
     random outliers spanning 349 - 359 keyframes passed each other's long cycles and went in as a
     run; at its odds a loose set needs ``loose_support``, 6, and they were six)."""
-    from robust_backend.core.edges import Edge, EdgeKind
     from robust_backend.robust.base import GraphView
     from robust_backend.robust.consensus import RUN_ODDS, Group
 
-    mode = _mode_on_a_chain()
-    info = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])
-    for k in range(79, 300):
-        mode.chain.add_odometry(Edge(k, k + 1, gtsam.Pose2(1.0, 0.0, 0.0), info, EdgeKind.ODOMETRY))
+    mode = _mode_on_a_chain(301)
     for index in range(12):  # one span (100), 15 keyframes apart, mutually consistent
         group = Group(len(mode._groups), [], [10 + 15 * index] * 2, [110 + 15 * index] * 2)
         mode._groups.append(group)
