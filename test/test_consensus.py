@@ -718,6 +718,35 @@ def test_a_loose_run_goes_in_only_while_the_stream_shows_few_rejected_per_accept
         assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(12))
 
 
+@pytest.mark.parametrize("accepted", [4, 24])
+def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch, accepted):
+    """A sparse run of min_support (3) that passes a loose map goes in at the stream's lone odds
+    (LONE_ODDS accepted per rejected, where a loose pair of one group goes in too), not at the
+    run odds alone, where a loose run needs ``run_support`` (4): ais2klinik's 10166 -> 10574,
+    10131 -> 10606, 10102 -> 10634, travelled back, stayed out (objective x15.2 -> x10.7 with them)."""
+    from robust_backend.robust.base import GraphView
+    from robust_backend.robust.consensus import LONE_ODDS, RUN_ODDS, Group
+
+    mode = _mode_on_a_chain(301)
+    for index in range(3):  # one sum (450), travelled back, 15 keyframes apart
+        a, b = 200 - 15 * index, 250 + 15 * index
+        group = Group(len(mode._groups), [], [a, a], [b, b])
+        mode._groups.append(group)
+        _member(mode, index, a, b, 0.0, group)
+        mode._reject(index)
+    mode._accepted = accepted  # as if so many had gone in before
+    assert len(mode._rejected) + 1 <= RUN_ODDS * (accepted + 1)  # both at the run odds
+    assert (accepted >= LONE_ODDS * (len(mode._rejected) + 1)) == (accepted == 24)
+    assert mode.config["consensus.run_support"] == 4
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (list(members), True))  # a loose map
+    view = GraphView(odometry=[], estimate=gtsam.Values(), loop_closures={}, newest_keyframe=299)
+    taken = mode._runs_final(view)
+    if accepted == 24:
+        assert sorted(taken) == [0, 1, 2] and mode._group_of[0].provisional
+    else:
+        assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(3))
+
+
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
     """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
     PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and

@@ -736,6 +736,8 @@ class ConsensusMode(RobustMode):
         world). A loose run goes in only while the stream has shown at most RUN_ODDS rejected loop
         closures per accepted one: where random outliers crowd it, lone ones at one span pass each
         other's long cycles (MIT + 1000 random: six spanning 349 - 359 keyframes went in as a run).
+        At the lone odds (_good_odds, where a pair of one group goes in: _pairs_final) a loose run
+        needs only ``min_support`` (ais2klinik's 10166 -> 10574, 10131 -> 10606, 10102 -> 10634).
         A revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
@@ -754,7 +756,7 @@ class ConsensusMode(RobustMode):
             tight = not any(tests[i][1] for i in passed) and self._scale_known()
             if not (tight or self._run_odds()):  # a loose run only where outliers do not crowd the stream
                 continue
-            if len(passed) < (support if tight else self.config["consensus.run_support"]):
+            if len(passed) < (support if tight or self._good_odds() else self.config["consensus.run_support"]):
                 continue
             first = self._links[passed[0]]
             group = Group(len(self._groups), [], [first.source] * 2, [first.target] * 2, provisional=not tight)
