@@ -14,7 +14,7 @@ from robust_backend.datasets.outliers import inject
 from robust_backend.datasets.stream import robot_stream
 from robust_backend.evaluation.metrics import position_rmse
 from robust_backend.robust import State, make_mode
-from robust_backend.robust.consensus import LONE_ODDS
+from robust_backend.robust.consensus import LONE_ODDS, PLAUSIBLE
 from robust_backend.robust.pairwise import Link, consistent_set, cycle_chi2, oriented
 from robust_backend.robust.rrr_chain import OdometryChain
 
@@ -745,6 +745,33 @@ def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch,
         assert sorted(taken) == [0, 1, 2] and mode._group_of[0].provisional
     else:
         assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(3))
+
+
+def test_a_short_loop_precise_where_its_odometry_is_loose_takes_the_innovation_test(monkeypatch):
+    """A short loop closure stating information 1e8 across a chain whose odometry knows that
+    direction to 0.5 m a step, 3 cm off the estimate (chi2 9e4 alone, far beyond PLAUSIBLE agree
+    bounds), lies within them once the odometry's covariance between its ends is added: it takes
+    the innovation test and goes in (cubicle's 14 rejected ones, 1 - 3 keyframes apart, x176 of
+    its objective). A local outlier 2 m off and a long loop closure as precise stay untested."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView, LoopClosure
+
+    mode = _mode_on_a_chain()
+    estimate = gtsam.Values()
+    for k in range(80):
+        estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
+    mode._scale = 0.01  # the graph's variance factor: PLAUSIBLE agree bounds are chi2 6.5
+    info = np.diag([1e4, 1e8, 1e4])
+    for index, (a, b, offset) in enumerate(((10, 12, 0.03), (20, 22, 2.0), (30, 60, 0.03))):
+        mode._add(LoopClosure(index, Edge(a, b, gtsam.Pose2(float(b - a), offset, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+    view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
+    chi2 = mode.residuals.chi2_rows(estimate, [mode.residuals.row_of[0]])[0]
+    assert chi2 > 1e4 * PLAUSIBLE * mode.agree_bound * mode._scale
+    tested = []
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+                                                                               or (list(members), False)))
+    assert mode._alone([0, 1, 2], view) == [0]
+    assert tested == [[0]] and mode._state[0] is State.ACCEPTED
 
 
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):

@@ -1042,13 +1042,30 @@ class ConsensusMode(RobustMode):
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
         for index, x in zip(candidates, chi2):
-            if x > PLAUSIBLE * self.agree_bound * self._scale:
+            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
                 continue
             passed, loose = self._innovation([index], view)
             if passed and not loose:
                 self._accept(index)
                 taken.append(index)
         return taken
+
+    def _plausible_short(self, index: int, estimate: gtsam.Values) -> bool:
+        """Whether a short loop (within 2 windows) lies within PLAUSIBLE agree bounds of the
+        estimate once the odometry's covariance between its ends is added to its own. That
+        covariance bounds the map's marginal there from above, so one beyond is beyond the
+        innovation test too; one within takes it. Where a loop closure states information of 1e6 -
+        1e8 along a direction its odometry leaves loose, a few cm off the estimate is chi2 1e3 - 1e5
+        alone (cubicle's 14 rejected ones, 1 - 3 keyframes apart, which its optimum fits: x176 of
+        its objective without them); a local outlier between places metres apart stays far."""
+        link = self._links[index]
+        if link.target - link.source > self.reach:
+            return False
+        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
+        error = logmap(link.measurement.between(predicted))
+        between = odometry(self.chain, link.source, link.target)[1]
+        return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
