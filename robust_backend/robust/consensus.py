@@ -8,7 +8,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    loop closure), is within the ``consensus.quantile`` bound goes in at once: it says what the
    map already says. Rejected ones are tested again when the accepted set has changed.
 2. **singles**: one near the estimate goes in alone by the innovation test (its chi2 with
-   iSAM2's joint marginal of its keyframes added) where that marginal is tight.
+   iSAM2's joint marginal of its keyframes added) where that marginal is tight; a short loop far
+   more precise than its odometry is near also once the odometry's covariance between its ends is
+   added (an upper bound of that marginal).
 3. **sets**: the others gather in groups whose two ends lie within ``consensus.window``
    keyframes of the group's (the run of loop closures one revisit produces); the largest
    mutually consistent set of a group (:mod:`.pairwise`, PCM's cycle test through the odometry)
@@ -142,6 +144,11 @@ SCALE_FLOOR = 0.01
 #: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
 #: tested alone by the innovation test (a marginal each: outliers metres off are left out first).
 PLAUSIBLE = 10.0
+#: A short loop whose chi2 against the estimate with its own covariance is above this many times
+#: that with its odometry's covariance between its ends added is far more precise than its odometry
+#: (:meth:`ConsensusMode._plausible_short`): cubicle's rejected ones 6e3 - 1e9, a Manhattan local
+#: outlier as precise as its odometry 18.
+PRECISE = 100.0
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
 #: Lone loop closures gather only while the graph has fewer accepted loop closures than one per
@@ -1037,12 +1044,13 @@ class ConsensusMode(RobustMode):
         return taken
 
     def _alone(self, candidates: List[int], view: GraphView) -> List[int]:
-        """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
-        innovation test, each alone, where the map is tight: accepted."""
+        """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds, or a short loop by
+        :meth:`_plausible_short`) that pass the innovation test, each alone, where the map is
+        tight: accepted."""
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
         for index, x in zip(candidates, chi2):
-            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
+            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate, x):
                 continue
             passed, loose = self._innovation([index], view)
             if passed and not loose:
@@ -1050,14 +1058,17 @@ class ConsensusMode(RobustMode):
                 taken.append(index)
         return taken
 
-    def _plausible_short(self, index: int, estimate: gtsam.Values) -> bool:
-        """Whether a short loop (within 2 windows) lies within PLAUSIBLE agree bounds of the
-        estimate once the odometry's covariance between its ends is added to its own. That
-        covariance bounds the map's marginal there from above, so one beyond is beyond the
-        innovation test too; one within takes it. Where a loop closure states information of 1e6 -
-        1e8 along a direction its odometry leaves loose, a few cm off the estimate is chi2 1e3 - 1e5
-        alone (cubicle's 14 rejected ones, 1 - 3 keyframes apart, which its optimum fits: x176 of
-        its objective without them); a local outlier between places metres apart stays far."""
+    def _plausible_short(self, index: int, estimate: gtsam.Values, alone: float) -> bool:
+        """Whether a short loop (within 2 windows) far more precise than its odometry (its chi2
+        ``alone``, with its own covariance, over PRECISE times that with the odometry's covariance
+        between its ends added) lies within PLAUSIBLE agree bounds of the estimate with that
+        covariance added. It bounds the map's marginal there from above, so one beyond is beyond
+        the innovation test too; one within takes it. Where a loop closure states information of
+        1e6 - 1e8 along a direction its odometry leaves loose, a few cm off the estimate is chi2
+        1e3 - 1e5 alone (cubicle's 14 rejected ones, 1 - 3 keyframes apart, which its optimum fits:
+        x176 of its objective without them). Without the precision condition a local outlier 1 m
+        off, as precise as its odometry (the ratio 18), passed Manhattan's marginal over 17 steps
+        (+ 1000 local seed 1)."""
         link = self._links[index]
         if link.target - link.source > self.reach:
             return False
@@ -1065,7 +1076,8 @@ class ConsensusMode(RobustMode):
         predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
         error = logmap(link.measurement.between(predicted))
         between = odometry(self.chain, link.source, link.target)[1]
-        return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
+        chi2 = float(error @ np.linalg.solve(link.covariance + between, error))
+        return chi2 <= PLAUSIBLE * self.agree_bound * self._scale and alone > PRECISE * chi2
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
