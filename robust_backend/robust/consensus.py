@@ -1062,7 +1062,9 @@ class ConsensusMode(RobustMode):
         alone (cubicle's 14 rejected ones, 1 - 3 keyframes apart, which its optimum fits: x176 of
         its objective without them); a local outlier between places metres apart stays far. Asked
         only at the end, at the stream's lone odds (_singles_final): during the stream it let a
-        local outlier 1 m off pass Manhattan's marginal over 17 steps (+ 1000 local seed 1)."""
+        local outlier 1 m off pass Manhattan's marginal over 17 steps (+ 1000 local seed 1) and a
+        random one Sphere400's over 19 (+ 1000 random, noisy, seed 1), whose loop closures state
+        far more than its odometry there, so no precision condition kept it out."""
         link = self._links[index]
         if link.target - link.source > self.reach:
             return False
