@@ -747,15 +747,16 @@ def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch,
         assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(3))
 
 
-def test_a_short_loop_precise_where_its_odometry_is_loose_is_tested_alone_again_at_the_end(monkeypatch):
-    """A rejected short loop closure stating information 1e8 across a chain whose odometry knows
+def test_a_short_loop_precise_where_its_odometry_is_loose_takes_the_innovation_test(monkeypatch):
+    """A loop closure 2 keyframes apart stating information 1e8 across a chain whose odometry knows
     that direction to 0.5 m a step, 3 cm off the estimate (chi2 9e4 alone, far beyond PLAUSIBLE
-    agree bounds), lies within them once the odometry's covariance between its ends is added: at
-    the end, at the stream's lone odds, it takes the innovation test again and goes in (cubicle's
-    14 rejected short ones: x176 of its objective). A local outlier 2 m off and a long loop closure
-    as precise stay untested, and singles' gate during the stream is as before."""
+    agree bounds), lies within them once the odometry's covariance between its ends is added: it
+    takes the innovation test and goes in (cubicle's 14 rejected ones, 1 - 3 keyframes apart: x176
+    of its objective). Not tested: one as precise 2 m off, and as precise over 10 or 30 keyframes
+    (beyond SHORT_SPAN: over 17 - 19 steps outliers passed a loose stretch)."""
     from robust_backend.core.edges import Edge, EdgeKind
     from robust_backend.robust.base import GraphView, LoopClosure
+    from robust_backend.robust.consensus import SHORT_SPAN
 
     mode = _mode_on_a_chain()
     estimate = gtsam.Values()
@@ -763,19 +764,16 @@ def test_a_short_loop_precise_where_its_odometry_is_loose_is_tested_alone_again_
         estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
     mode._scale = 0.01  # the graph's variance factor: PLAUSIBLE agree bounds are chi2 6.5
     info = np.diag([1e4, 1e8, 1e4])
-    for index, (a, b, offset) in enumerate(((10, 12, 0.03), (20, 22, 2.0), (30, 60, 0.03))):
+    for index, (a, b, offset) in enumerate(((10, 12, 0.03), (20, 22, 2.0), (30, 40, 0.03), (40, 70, 0.03))):
         mode._add(LoopClosure(index, Edge(a, b, gtsam.Pose2(float(b - a), offset, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+    assert 2 <= SHORT_SPAN < 10
     view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
     chi2 = mode.residuals.chi2_rows(estimate, [mode.residuals.row_of[0]])[0]
     assert chi2 > 1e4 * PLAUSIBLE * mode.agree_bound * mode._scale
     tested = []
     monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
                                                                                or (list(members), False)))
-    assert mode._alone([0, 1, 2], view) == [] and tested == []  # singles during the stream: the gate alone
-    for index in range(3):
-        mode._reject(index)
-    mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))
-    assert mode._singles_final(view) == [0]
+    assert mode._alone([0, 1, 2, 3], view) == [0]
     assert tested == [[0]] and mode._state[0] is State.ACCEPTED
 
 

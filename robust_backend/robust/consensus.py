@@ -8,7 +8,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    loop closure), is within the ``consensus.quantile`` bound goes in at once: it says what the
    map already says. Rejected ones are tested again when the accepted set has changed.
 2. **singles**: one near the estimate goes in alone by the innovation test (its chi2 with
-   iSAM2's joint marginal of its keyframes added) where that marginal is tight.
+   iSAM2's joint marginal of its keyframes added) where that marginal is tight; one within
+   SHORT_SPAN keyframes is near also once its odometry's covariance is added (an upper bound of
+   that marginal).
 3. **sets**: the others gather in groups whose two ends lie within ``consensus.window``
    keyframes of the group's (the run of loop closures one revisit produces); the largest
    mutually consistent set of a group (:mod:`.pairwise`, PCM's cycle test through the odometry)
@@ -37,9 +39,7 @@ them). Each update, for the loop closures whose keyframes are folded:
    the same place (pairwise cycles through the map's path between their other ends) go in
    together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
 10. **alone again**: at the end, a rejected loop closure near the estimate takes the singles' test
-   again against the final map (a revisit expired alone against a map later loops tightened); a
-   short loop is near also once its odometry's covariance between its ends is added (an upper
-   bound of the marginal).
+   again against the final map (a revisit expired alone against a map later loops tightened).
 11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
    at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
    set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
@@ -144,6 +144,10 @@ SCALE_FLOOR = 0.01
 #: A pending loop closure whose chi2 against the estimate is within this many agree bounds is
 #: tested alone by the innovation test (a marginal each: outliers metres off are left out first).
 PLAUSIBLE = 10.0
+#: A loop closure at most this many keyframes apart may take the singles' innovation test when it is
+#: near the estimate only once its odometry's covariance is added (:meth:`ConsensusMode._plausible_short`):
+#: cubicle's precise ones are 1 - 3 apart; over 17 - 19 steps outliers passed a loose stretch.
+SHORT_SPAN = 3
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
 #: Lone loop closures gather only while the graph has fewer accepted loop closures than one per
@@ -723,7 +727,7 @@ class ConsensusMode(RobustMode):
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
             return []
-        taken = self._alone(todo, view, short=True)
+        taken = self._alone(todo, view)
         self.stats.final_singles += len(taken)
         return taken
 
@@ -1038,14 +1042,13 @@ class ConsensusMode(RobustMode):
         self.stats.singles += len(taken)
         return taken
 
-    def _alone(self, candidates: List[int], view: GraphView, short: bool = False) -> List[int]:
-        """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds; ``short``: a short
-        loop also by :meth:`_plausible_short`) that pass the innovation test, each alone, where the
-        map is tight: accepted."""
+    def _alone(self, candidates: List[int], view: GraphView) -> List[int]:
+        """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
+        innovation test, each alone, where the map is tight: accepted."""
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
         for index, x in zip(candidates, chi2):
-            if x > PLAUSIBLE * self.agree_bound * self._scale and not (short and self._plausible_short(index, view.estimate)):
+            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
                 continue
             passed, loose = self._innovation([index], view)
             if passed and not loose:
@@ -1054,19 +1057,19 @@ class ConsensusMode(RobustMode):
         return taken
 
     def _plausible_short(self, index: int, estimate: gtsam.Values) -> bool:
-        """Whether a short loop (within 2 windows) lies within PLAUSIBLE agree bounds of the
-        estimate once the odometry's covariance between its ends is added to its own. That
+        """Whether a loop closure within SHORT_SPAN keyframes lies within PLAUSIBLE agree bounds of
+        the estimate once the odometry's covariance between its ends is added to its own. That
         covariance bounds the map's marginal there from above, so one beyond is beyond the
         innovation test too; one within takes it. Where a loop closure states information of 1e6 -
         1e8 along a direction its odometry leaves loose, a few cm off the estimate is chi2 1e3 - 1e5
         alone (cubicle's 14 rejected ones, 1 - 3 keyframes apart, which its optimum fits: x176 of
-        its objective without them); a local outlier between places metres apart stays far. Asked
-        only at the end, at the stream's lone odds (_singles_final): during the stream it let a
-        local outlier 1 m off pass Manhattan's marginal over 17 steps (+ 1000 local seed 1) and a
-        random one Sphere400's over 19 (+ 1000 random, noisy, seed 1), whose loop closures state
-        far more than its odometry there, so no precision condition kept it out."""
+        its objective without them); a local outlier between places metres apart stays far. Over
+        longer spans the innovation test alone let outliers through that fit a loose stretch: a
+        local one 1 m off over 17 steps of Manhattan (+ 1000 local seed 1) and a random one over 19
+        of Sphere400 (+ 1000 random, noisy, seed 1), whose loop closures state far more than its
+        odometry there."""
         link = self._links[index]
-        if link.target - link.source > self.reach:
+        if link.target - link.source > SHORT_SPAN:
             return False
         read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
         predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
