@@ -507,8 +507,7 @@ class ConsensusMode(RobustMode):
             if link.target - link.source <= reach or k < 0 or not 0 < link.target - touched[k] <= reach:
                 continue
             head = odometry(self.chain, touched[k], link.target)[1]
-            predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
-            error = logmap(link.measurement.between(predicted))
+            error = self._error(link, read)
             if float(error @ np.linalg.solve(scale * link.covariance + head, error)) <= self.single_bound * self._scale:
                 agreed.append(index)
         for index in agreed:
@@ -1015,8 +1014,7 @@ class ConsensusMode(RobustMode):
         passed = []
         for index in members:
             link = self._links[index]
-            predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
-            error = logmap(link.measurement.between(predicted))
+            error = self._error(link, read)
             if float(error @ np.linalg.solve(link.covariance + relative, error)) <= self.single_bound * (scale or self._scale):
                 passed.append(index)
         return passed, self._loose(relative)
@@ -1056,6 +1054,12 @@ class ConsensusMode(RobustMode):
                 taken.append(index)
         return taken
 
+    def _error(self, link: Link, read: Callable[[int], Any]) -> np.ndarray:
+        """A link's measurement against the estimate (``read``: its atPose2 / atPose3), in the
+        tangent space of the measurement: what agree, the innovation test and _plausible_short weigh."""
+        predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
+        return logmap(link.measurement.between(predicted))
+
     def _plausible_short(self, index: int, estimate: gtsam.Values) -> bool:
         """Whether a loop closure within SHORT_SPAN keyframes lies within PLAUSIBLE agree bounds of
         the estimate once the odometry's covariance between its ends is added to its own. That
@@ -1071,9 +1075,7 @@ class ConsensusMode(RobustMode):
         link = self._links[index]
         if link.target - link.source > SHORT_SPAN:
             return False
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
-        predicted = read(self.chain.keys[link.source]).between(read(self.chain.keys[link.target]))
-        error = logmap(link.measurement.between(predicted))
+        error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
         between = odometry(self.chain, link.source, link.target)[1]
         return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
 
