@@ -455,3 +455,24 @@ def test_evaluate_says_it_bridged_a_gap_in_the_odometry(tmp_path: Path, capsys) 
     assert "evaluate: gap/gauss: 1 odometry gap(s) bridged by a step the map does not know (2->3)" in err, err
     assert "refused" not in err, err
     assert json.loads(out_json.read_text())["poses"] == 6
+
+
+def test_a_loop_closure_onto_the_first_keyframe_after_a_gap_waits_for_the_bridge(tmp_path: Path, capsys) -> None:
+    """Delivered at its newer keyframe, a loop closure onto the keyframe right after an odometry gap
+    (1 -> 3 where 2 -> 3 is missing) comes before the odometry 3 -> 4 whose bridge makes keyframe 3;
+    the live node holds it until the keyframe exists, and so does the offline run (SE-Sync's cubicle
+    refused 1178 such as future_keyframe until session 29)."""
+    from robust_backend.tools import evaluate
+
+    info = "100 0 0 100 0 100"
+    lines = [f"VERTEX_SE2 {i} {float(i)} 0 0" for i in range(6)]
+    lines += [f"EDGE_SE2 {i} {i + 1} 1 0 0 {info}" for i in (0, 1, 3, 4)]  # no 2 -> 3
+    lines += [f"EDGE_SE2 1 3 2 0 0 {info}", f"EDGE_SE2 0 5 5 0 0 {info}"]
+    graph = tmp_path / "gap.g2o"
+    graph.write_text("\n".join(lines) + "\n")
+    out_json = tmp_path / "out.jsonl"
+    assert evaluate.main(["--dataset", str(graph), "--mode", "gauss", "--json", str(out_json)]) == 0
+    err = capsys.readouterr().err
+    assert "refused" not in err, err
+    row = json.loads(out_json.read_text())
+    assert row["poses"] == 6 and row["accepted"] == 2, row

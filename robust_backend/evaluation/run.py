@@ -94,16 +94,24 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
     index_of: Dict[int, int] = {}  # stream loop-closure ordinal -> the backend's loop-closure index
     ordinal = 0
     gaps: List[Tuple[int, int]] = []
+    held: List[Tuple[int, Edge]] = []  # (stream loop-closure ordinal, edge) naming a keyframe not made yet
     for n, edge in enumerate(stream.edges):
-        index = _submit(backend, edge, gap_sigma, gaps)
         if edge.kind is EdgeKind.LOOP_CLOSURE:
-            if index is not None:
-                index_of[ordinal] = index
+            if backend.is_future(edge.source) or backend.is_future(edge.target):
+                held.append((ordinal, edge))
+            else:
+                index = _submit(backend, edge, gap_sigma, gaps)
+                if index is not None:
+                    index_of[ordinal] = index
             ordinal += 1
+        else:
+            _submit(backend, edge, gap_sigma, gaps)
+            held = _release(backend, held, index_of, gap_sigma, gaps, final=False)
         while (report := backend.step()) is not None:
             reports.append(report)
             if progress:
                 progress(n + 1, total)
+    _release(backend, held, index_of, gap_sigma, gaps, final=True)
     reports.extend(backend.flush())
     elapsed = time.perf_counter() - start
     if progress:
@@ -142,6 +150,24 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
         dim=settings.dim, group_size=label.pop("group_size", 0), params=dict(params or {}))
     return TrialOutput(result, poses, backend, {k: k in accepted for k in weights}, [r.seconds for r in reports],
                        index_of, gaps)
+
+
+def _release(backend: Backend, held: List[Tuple[int, Edge]], index_of: Dict[int, int], gap_sigma: float,
+             gaps: List[Tuple[int, int]], final: bool) -> List[Tuple[int, Edge]]:
+    """Submit the held loop closures whose keyframes exist now, and every one at the end (``final``:
+    refused as future_keyframe, counted); the rest, still waiting. A loop closure stamped at the
+    first keyframe after an odometry gap arrives before the odometry whose bridge makes that keyframe
+    (SE-Sync's cubicle: 1178 of its loop closures); the live node holds it until the keyframe exists
+    (live.LiveGraph), so the offline run does too."""
+    waiting = []
+    for ordinal, edge in held:
+        if final or not (backend.is_future(edge.source) or backend.is_future(edge.target)):
+            index = _submit(backend, edge, gap_sigma, gaps)
+            if index is not None:
+                index_of[ordinal] = index
+        else:
+            waiting.append((ordinal, edge))
+    return waiting
 
 
 def _submit(backend: Backend, edge: Edge, gap_sigma: float, gaps: List[Tuple[int, int]]) -> Optional[int]:
