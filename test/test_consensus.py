@@ -777,6 +777,38 @@ def test_a_short_loop_precise_where_its_odometry_is_loose_takes_the_innovation_t
     assert tested == [[0]] and mode._state[0] is State.ACCEPTED
 
 
+def test_softening_at_the_end_lets_the_end_steps_look_again(monkeypatch):
+    """Softening an accepted loop closure changes the map as accepting one does, so the end steps
+    that found a rejected one wanting look at it again (cubicle: 5701 -> 5703 and 5710 -> 5712 failed
+    the map before softening and passed it after, x6.8 -> x1.005 of its objective); without a
+    softening, nor a new accepted set, they do not."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView, LoopClosure
+
+    mode = _mode_on_a_chain()
+    estimate = gtsam.Values()
+    for k in range(80):
+        estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
+    info = np.diag([1 / 0.01 ** 2] * 3)
+    mode._add(LoopClosure(0, Edge(10, 60, gtsam.Pose2(50.0, 0.1, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+    mode._reject(0)
+    mode._add(LoopClosure(1, Edge(20, 70, gtsam.Pose2(50.0, 0.2, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+    mode._accept(1)
+    mode._in_graph.add(1)  # in the graph, 0.2 m off the estimate: chi2 400, beyond its 3 degrees of freedom
+    mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))
+    view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
+    tested, loose = [], [True]
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+                                                                               or (list(members), loose[0])))
+    assert mode._singles_final(view) == [] and tested == [[0]]  # the map before softening is loose there
+    assert mode._singles_final(view) == [] and tested == [[0]]  # the same map: not again
+    softened = mode._soften(view)
+    assert softened.add == [1] and softened.remove == [1]
+    loose[0] = False
+    assert mode._singles_final(view) == [0] and tested == [[0], [0]]
+    assert mode._state[0] is State.ACCEPTED
+
+
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
     """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
     PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and

@@ -707,8 +707,11 @@ class ConsensusMode(RobustMode):
         """Whether an end step (singles, runs, pairs, shared) looks at this accepted set and these
         rejected loop closures for the first time: each looks once, what it found wanting stays so
         until the map changes or more are rejected (the end's first round expires what was still
-        pending after the steps ran)."""
-        seen = (self._version, len(self._rejected))
+        pending after the steps ran). Softening changes the map too: cubicle's 5701 -> 5703 and
+        5710 -> 5712 (across odometry gaps, information 3e8 - 1e9 along one axis, chi2 2e3 - 8e3 at
+        the estimate) were left rejected by the map before it and pass the softened one (innovation
+        5.1 / 1.9 against a bound of 6.0)."""
+        seen = (self._version, len(self._rejected), len(self._soft))
         if self._looked.get(step) == seen:
             return False
         self._looked[step] = seen
