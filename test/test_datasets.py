@@ -436,25 +436,31 @@ def test_edges_without_vertices_get_chained_initial(tmp_path: Path) -> None:
     assert ds.initial[2].x() == pytest.approx(1.0) and ds.initial[2].y() == pytest.approx(1.0)
 
 
-def test_evaluate_says_it_bridged_a_gap_in_the_odometry(tmp_path: Path, capsys) -> None:
-    """A graph file whose odometry has a gap (as SE-Sync's ais2klinik, 7289 -> 7290 missing): bridged
-    as the live node bridges it (core.gaps: a step the map does not know), so the keyframes after it
-    are in the graph, placed by the loop closure across it; evaluate says so (until session 21 they
-    were refused: "3 edges refused (future_keyframe 3)")."""
+def _evaluate_with_a_gap(tmp_path: Path, capsys, loops) -> tuple:
+    """`evaluate --mode gauss` on six keyframes 1 m apart whose odometry misses 2 -> 3, with the
+    exact loop closures ``loops`` (older, newer) in file order: its JSON row and stderr."""
     from robust_backend.tools import evaluate
 
     info = "100 0 0 100 0 100"
     lines = [f"VERTEX_SE2 {i} {float(i)} 0 0" for i in range(6)]
     lines += [f"EDGE_SE2 {i} {i + 1} 1 0 0 {info}" for i in (0, 1, 3, 4)]  # no 2 -> 3
-    lines += [f"EDGE_SE2 0 5 5 0 0 {info}", f"EDGE_SE2 0 2 2 0 0 {info}"]
+    lines += [f"EDGE_SE2 {a} {b} {b - a} 0 0 {info}" for a, b in loops]
     graph = tmp_path / "gap.g2o"
     graph.write_text("\n".join(lines) + "\n")
     out_json = tmp_path / "out.jsonl"
     assert evaluate.main(["--dataset", str(graph), "--mode", "gauss", "--json", str(out_json)]) == 0
-    err = capsys.readouterr().err
+    return json.loads(out_json.read_text()), capsys.readouterr().err
+
+
+def test_evaluate_says_it_bridged_a_gap_in_the_odometry(tmp_path: Path, capsys) -> None:
+    """A graph file whose odometry has a gap (as SE-Sync's ais2klinik, 7289 -> 7290 missing): bridged
+    as the live node bridges it (core.gaps: a step the map does not know), so the keyframes after it
+    are in the graph, placed by the loop closure across it; evaluate says so (until session 21 they
+    were refused: "3 edges refused (future_keyframe 3)")."""
+    row, err = _evaluate_with_a_gap(tmp_path, capsys, [(0, 5), (0, 2)])
     assert "evaluate: gap/gauss: 1 odometry gap(s) bridged by a step the map does not know (2->3)" in err, err
     assert "refused" not in err, err
-    assert json.loads(out_json.read_text())["poses"] == 6
+    assert row["poses"] == 6
 
 
 def test_a_loop_closure_onto_the_first_keyframe_after_a_gap_waits_for_the_bridge(tmp_path: Path, capsys) -> None:
@@ -462,17 +468,6 @@ def test_a_loop_closure_onto_the_first_keyframe_after_a_gap_waits_for_the_bridge
     (1 -> 3 where 2 -> 3 is missing) comes before the odometry 3 -> 4 whose bridge makes keyframe 3;
     the live node holds it until the keyframe exists, and so does the offline run (SE-Sync's cubicle
     refused 1178 such as future_keyframe until session 29)."""
-    from robust_backend.tools import evaluate
-
-    info = "100 0 0 100 0 100"
-    lines = [f"VERTEX_SE2 {i} {float(i)} 0 0" for i in range(6)]
-    lines += [f"EDGE_SE2 {i} {i + 1} 1 0 0 {info}" for i in (0, 1, 3, 4)]  # no 2 -> 3
-    lines += [f"EDGE_SE2 1 3 2 0 0 {info}", f"EDGE_SE2 0 5 5 0 0 {info}"]
-    graph = tmp_path / "gap.g2o"
-    graph.write_text("\n".join(lines) + "\n")
-    out_json = tmp_path / "out.jsonl"
-    assert evaluate.main(["--dataset", str(graph), "--mode", "gauss", "--json", str(out_json)]) == 0
-    err = capsys.readouterr().err
+    row, err = _evaluate_with_a_gap(tmp_path, capsys, [(1, 3), (0, 5)])
     assert "refused" not in err, err
-    row = json.loads(out_json.read_text())
     assert row["poses"] == 6 and row["accepted"] == 2, row
