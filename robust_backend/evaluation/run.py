@@ -97,7 +97,7 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
     held: List[Tuple[int, Edge]] = []  # (stream loop-closure ordinal, edge) naming a keyframe not made yet
     for n, edge in enumerate(stream.edges):
         if edge.kind is EdgeKind.LOOP_CLOSURE:
-            if backend.is_future(edge.source) or backend.is_future(edge.target):
+            if _names_future(backend, edge):
                 held.append((ordinal, edge))
             else:
                 index = _submit(backend, edge, gap_sigma, gaps)
@@ -152,6 +152,11 @@ def run_stream(stream: Stream, mode: Union[str, RobustMode], settings: BackendSe
                        index_of, gaps)
 
 
+def _names_future(backend: Backend, edge: Edge) -> bool:
+    """Whether a loop closure names a keyframe the backend has not made yet (newer than all it has)."""
+    return backend.is_future(edge.source) or backend.is_future(edge.target)
+
+
 def _release(backend: Backend, held: List[Tuple[int, Edge]], index_of: Dict[int, int], gap_sigma: float,
              gaps: List[Tuple[int, int]], final: bool) -> List[Tuple[int, Edge]]:
     """Submit the held loop closures whose keyframes exist now, and every one at the end (``final``:
@@ -161,7 +166,7 @@ def _release(backend: Backend, held: List[Tuple[int, Edge]], index_of: Dict[int,
     (live.LiveGraph), so the offline run does too."""
     waiting = []
     for ordinal, edge in held:
-        if final or not (backend.is_future(edge.source) or backend.is_future(edge.target)):
+        if final or not _names_future(backend, edge):
             index = _submit(backend, edge, gap_sigma, gaps)
             if index is not None:
                 index_of[ordinal] = index
