@@ -363,7 +363,7 @@ def test_a_revisit_short_only_of_support_is_tested_again_at_run_support(monkeypa
         _member(mode, i, 10 + i, 40 + i, 0.0, group)
     tested = []
 
-    def innovation(members, view, scale=None):  # the map loose; every member passes, or one
+    def innovation(members, view, scale=None, need=0):  # the map loose; every member passes, or one
         tested.append(list(members))
         return (list(members) if all_pass else list(members[:1])), True
 
@@ -404,7 +404,7 @@ def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
         mode._reject(i)
     tested = []
     loose = [True]
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (tested.append(list(members))
                                                                                or (list(members), loose[0])))
     monkeypatch.setattr(mode, "_scale_known", lambda: True)
     assert mode._revisit(None) == []  # the final map is loose there: it stays out
@@ -584,6 +584,27 @@ def test_revisits_agreeing_on_a_keyframe_the_map_puts_elsewhere_go_in_at_the_end
     assert moved < 0.01, moved
 
 
+def test_an_end_round_re_test_that_fails_at_a_looser_earlier_marginal_asks_no_marginal(monkeypatch):
+    """The end's rounds re-test rejected loop closures after each accepted set; one that fails even
+    with twice the marginal its keyframes had when last asked is decided without a new one (accepted
+    loop closures only shrink it). Decisions and estimate are those of asking every time (the
+    slack so large that nothing is spared), with fewer marginals (cubicle + 1000 random: the end's
+    rounds did not finish, 1 - 3 s a marginal)."""
+    from robust_backend.evaluation.run import run_stream
+    from robust_backend.robust import consensus
+
+    world, _ = _glitched_grid()
+    stream, _, false = _stream_of(inject(world, 100, "random", seed=1))
+    clean = run_stream(robot_stream(world), "gauss", BackendSettings(dim=2), {})
+    spared, taken, moved = _consensus_beside(clean, stream)
+    monkeypatch.setattr(consensus, "RETEST_SLACK", 1e12)
+    asked, taken_asking, moved_asking = _consensus_beside(clean, stream)
+    assert spared.backend.mode.stats.spared > 0 and asked.backend.mode.stats.spared == 0
+    assert spared.backend.mode.stats.marginals < asked.backend.mode.stats.marginals
+    assert taken == taken_asking and not taken & false
+    assert abs(moved - moved_asking) < 1e-9, (moved, moved_asking)
+
+
 def test_revisits_agreeing_on_a_keyframe_go_in_though_outliers_crowd_their_groups():
     """As above, with three false loop closures beside each of the keyframe's five (ends one to three
     keyframes on, metres off): they join the revisits' groups, which then hold more rejected than
@@ -709,7 +730,7 @@ def test_a_loose_run_goes_in_only_while_the_stream_shows_few_rejected_per_accept
     mode._accepted = accepted  # as if so many had gone in before
     assert (len(mode._rejected) + 1 <= RUN_ODDS * (accepted + 1)) == (accepted == 4)
     assert len(mode._consistent(list(range(12)))) == 12 >= mode.config["consensus.loose_support"]
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (list(members), True))  # a loose map
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (list(members), True))  # a loose map
     view = GraphView(odometry=[], estimate=gtsam.Values(), loop_closures={}, newest_keyframe=299)
     taken = mode._runs_final(view)
     if accepted:
@@ -738,7 +759,7 @@ def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch,
     assert len(mode._rejected) + 1 <= RUN_ODDS * (accepted + 1)  # both at the run odds
     assert (accepted >= LONE_ODDS * (len(mode._rejected) + 1)) == (accepted == 24)
     assert mode.config["consensus.run_support"] == 4
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (list(members), True))  # a loose map
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (list(members), True))  # a loose map
     view = GraphView(odometry=[], estimate=gtsam.Values(), loop_closures={}, newest_keyframe=299)
     taken = mode._runs_final(view)
     if accepted == 24:
@@ -771,7 +792,7 @@ def test_a_short_loop_precise_where_its_odometry_is_loose_takes_the_innovation_t
     chi2 = mode.residuals.chi2_rows(estimate, [mode.residuals.row_of[0]])[0]
     assert chi2 > 1e4 * PLAUSIBLE * mode.agree_bound * mode._scale
     tested = []
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (tested.append(list(members))
                                                                                or (list(members), False)))
     assert mode._alone([0, 1, 2, 3], view) == [0]
     assert tested == [[0]] and mode._state[0] is State.ACCEPTED
@@ -798,7 +819,7 @@ def test_softening_at_the_end_lets_the_end_steps_look_again(monkeypatch):
     mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))
     view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
     tested, loose = [], [True]
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (tested.append(list(members))
                                                                                or (list(members), loose[0])))
     assert mode._singles_final(view) == [] and tested == [[0]]  # the map before softening is loose there
     assert mode._singles_final(view) == [] and tested == [[0]]  # the same map: not again
@@ -829,7 +850,7 @@ def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(mon
         mode._reject(index)
     view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
     tested, loose = [], [True]
-    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None: (tested.append(list(members))
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (tested.append(list(members))
                                                                                or (list(members), loose[0])))
     assert mode._singles_final(view) == [] and tested == []  # outliers crowd the stream: not tested
     mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))  # the stream's odds now favour a true one

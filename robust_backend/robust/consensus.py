@@ -150,6 +150,9 @@ PLAUSIBLE = 10.0
 SHORT_SPAN = 3
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
+#: An end step's re-test asks iSAM2 for a marginal only where its loop closures could pass with
+#: this many times the marginal the same keyframes had when last asked (_fails_again)
+RETEST_SLACK = 2.0
 #: Lone loop closures gather only while the graph has fewer accepted loop closures than one per
 #: this many keyframes (where runs of them close the map, one far from its estimate is an outlier,
 #: and each would cost a marginal: Manhattan + 1000 random 944 marginals, 6.3 -> 16.8 s).
@@ -221,6 +224,7 @@ class Stats:
     revoked: int = 0
     expired: int = 0
     marginals: int = 0  # iSAM2 joint marginals asked for the innovation test
+    spared: int = 0  # end-step re-tests decided without a marginal: they fail even at a looser earlier one (_innovation)
     singles: int = 0  # loop closures taken alone by the innovation test
     audited: int = 0  # provisional groups revoked by the audit after a set went in
     lone: int = 0  # loop closures taken as a clique of the lone pool
@@ -286,6 +290,7 @@ class ConsensusMode(RobustMode):
         self._lone_tried: Dict[int, int] = {}  # pool member -> the accepted set's version it was last tested at
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
+        self._last_relative: Dict[Tuple[int, int], np.ndarray] = {}  # (source, target) -> its last marginal (_innovation)
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -686,7 +691,7 @@ class ConsensusMode(RobustMode):
             if len(best) < support:
                 continue
             self.stats.revisited += 1
-            passed, loose = self._innovation(best, view)
+            passed, loose = self._innovation(best, view, need=support)
             if loose or not self._scale_known() or len(passed) < support:
                 continue
             for index in passed:
@@ -729,7 +734,7 @@ class ConsensusMode(RobustMode):
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
             return []
-        taken = self._alone(todo, view)
+        taken = self._alone(todo, view, need=1)
         self.stats.final_singles += len(taken)
         return taken
 
@@ -759,7 +764,7 @@ class ConsensusMode(RobustMode):
             best = self._consistent(run)
             if len(best) < support:
                 continue
-            tests = {i: self._innovation([i], view) for i in best}  # a marginal each: a run is long
+            tests = {i: self._innovation([i], view, need=1) for i in best}  # a marginal each: a run is long
             passed = [i for i in best if tests[i][0]]
             tight = not any(tests[i][1] for i in passed) and self._scale_known()
             if not (tight or self._run_odds()):  # a loose run only where outliers do not crowd the stream
@@ -827,7 +832,7 @@ class ConsensusMode(RobustMode):
             if self._state.get(index) is not State.REJECTED or self._lone_tried.get(index) == self._version:
                 continue
             self._lone_tried[index] = self._version
-            passed, loose = self._innovation([index], view)
+            passed, loose = self._innovation([index], view, need=1)
             if passed and loose:
                 self._group_of[index].provisional = True
                 self._accept(index)
@@ -858,7 +863,7 @@ class ConsensusMode(RobustMode):
             best = self._consistent(rejected)
             if len(best) != 2 or len(best) >= support:  # a set of min_support: the revisit's test (9.)
                 continue
-            passed, loose = self._innovation(best, view)
+            passed, loose = self._innovation(best, view, need=2)
             if len(passed) < 2:
                 continue
             g.provisional = g.provisional or loose or not self._scale_known()  # as _map_test's
@@ -1002,25 +1007,50 @@ class ConsensusMode(RobustMode):
         return len(self._rejected) + 1 <= RUN_ODDS * (self._accepted + 1)
 
     def _innovation(self, members: List[int], view: GraphView,
-                    scale: Optional[float] = None) -> Tuple[List[int], bool]:
+                    scale: Optional[float] = None, need: int = 0) -> Tuple[List[int], bool]:
         """The members that agree with the estimate within their covariance plus iSAM2's marginal
         covariance of the relative pose of their keyframes (the chi2 a loop closure would add to
         the graph, to first order), and whether that marginal is loose: its translation standard
         deviation, at the graph's variance factor, above ``consensus.loose_steps`` odometry steps
         (the map cannot tell a false loop closure between places that far apart from a true one).
-        ``scale``: the bound's variance factor instead of the graph's."""
+        ``scale``: the bound's variance factor instead of the graph's. ``need``: the members the
+        caller needs (an end step's re-test); fewer pass even with RETEST_SLACK times the marginal
+        this pair of keyframes had when last asked, and none is asked (:meth:`_fails_again`)."""
         rep = self._links[members[len(members) // 2]]
+        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        bound = self.single_bound * (scale or self._scale)
+        if need and self._fails_again(members, rep, read, bound, need):
+            self.stats.spared += 1
+            return [], self._loose(self._last_relative[(rep.source, rep.target)])
         relative = self._relative_covariance(rep, view)
         if relative is None:  # no marginal (a solver fault): the least uncertain path's, an upper bound
             relative = self.paths.relative(rep.source, rep.target)[1]
-        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        else:
+            self._last_relative[(rep.source, rep.target)] = relative
         passed = []
         for index in members:
             link = self._links[index]
             error = self._error(link, read)
-            if float(error @ np.linalg.solve(link.covariance + relative, error)) <= self.single_bound * (scale or self._scale):
+            if float(error @ np.linalg.solve(link.covariance + relative, error)) <= bound:
                 passed.append(index)
         return passed, self._loose(relative)
+
+    def _fails_again(self, members: List[int], rep: Link, read: Callable[[int], Any], bound: float,
+                     need: int) -> bool:
+        """Whether fewer than ``need`` members pass the innovation test even with RETEST_SLACK times
+        the marginal last asked for this pair of keyframes: accepted loop closures only shrink it,
+        so the test at the current map fails too unless softening or revocations loosened it more
+        than that. The end's rounds re-test every closed group after each one that goes in; on
+        cubicle + 1000 random each marginal takes 1 - 3 s, and 11 rounds of them took 509 s."""
+        last = self._last_relative.get((rep.source, rep.target))
+        if last is None:
+            return False
+        passing = 0
+        for index in members:
+            link = self._links[index]
+            error = self._error(link, read)
+            passing += float(error @ np.linalg.solve(link.covariance + RETEST_SLACK * last, error)) <= bound
+        return passing < need
 
     def _loose(self, covariance: np.ndarray) -> bool:
         """A relative pose's translation standard deviation, at the graph's variance factor, above
@@ -1043,15 +1073,16 @@ class ConsensusMode(RobustMode):
         self.stats.singles += len(taken)
         return taken
 
-    def _alone(self, candidates: List[int], view: GraphView) -> List[int]:
+    def _alone(self, candidates: List[int], view: GraphView, need: int = 0) -> List[int]:
         """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
-        innovation test, each alone, where the map is tight: accepted."""
+        innovation test, each alone, where the map is tight: accepted. ``need``: 1 for a re-test
+        (:meth:`_innovation`)."""
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
         for index, x in zip(candidates, chi2):
             if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
                 continue
-            passed, loose = self._innovation([index], view)
+            passed, loose = self._innovation([index], view, need=need)
             if passed and not loose:
                 self._accept(index)
                 taken.append(index)
