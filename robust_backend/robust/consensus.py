@@ -25,7 +25,8 @@ them). Each update, for the loop closures whose keyframes are folded:
    gather in a pool when their group closes; the pool's consistent set goes in when it is most
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
-   set take the innovation test again against the final map, and go in where it is tight; then a
+   set take the innovation test again against the final map, and go in where it is tight (a large
+   set at NEAR_MISS times the bound, where the stream shows few outliers); then a
    lone one (of the pool, or of a group whose consistent set stayed below ``min_support``) that
    passes where that map is still loose goes in, provisional, when the stream has shown few
    outliers (``LONE_ODDS`` accepted per rejected).
@@ -150,6 +151,10 @@ PLAUSIBLE = 10.0
 SHORT_SPAN = 3
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
+#: A revisit's set at the stream's lone odds with NEAR_SUPPORT times ``consensus.min_support``
+#: members goes in when that many pass the innovation test at NEAR_MISS times its bound (_revisit)
+NEAR_SUPPORT = 2
+NEAR_MISS = 4.0
 #: An end step's re-test asks iSAM2 for a marginal only where its loop closures could pass with
 #: this many times the marginal the same keyframes had when last asked (_fails_again)
 RETEST_SLACK = 2.0
@@ -230,6 +235,7 @@ class Stats:
     lone: int = 0  # loop closures taken as a clique of the lone pool
     revisited: int = 0  # closed groups tested again at the end of the stream
     by_revisit: int = 0  # loop closures taken by those tests
+    near_misses: int = 0  # of which taken at NEAR_MISS times the bound (_revisit)
     softened: int = 0  # accepted loop closures given the Huber kernel at the end (_soften)
     shared: int = 0  # loop closures taken at the end as a consistent set at one keyframe (_shared_final)
     final_singles: int = 0  # rejected loop closures taken alone at the end against a tight final map (_singles_final)
@@ -677,7 +683,12 @@ class ConsensusMode(RobustMode):
         per accepted set; it goes in only where that map is tight. A group that expired against a
         loose map, before the loops around it were closed, is decided by the map that closed them
         (ais2klinik outlier-free: 23 more true loop closures, objective x126.6 -> x96.7; the
-        group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). One group a
+        group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). At the stream's
+        lone odds a set of NEAR_SUPPORT times ``min_support`` that fails goes in when that many pass
+        at NEAR_MISS times the bound: the marginal takes the odometry's error for white at the
+        graph's factor, and over a long loop a bias drifts more (ais2klinik's 3071 -> 6204 ..:
+        nine consistent ones at 2.5 - 2.7 times the bound; the false groups' sets of Ring,
+        RingCity, Manhattan, Sphere2500, City10000 + 1000 group at 15 - 1e5 times). One group a
         round: the next is tested against the map with it."""
         support = self.config["consensus.min_support"]
         for g in self._groups:
@@ -692,7 +703,14 @@ class ConsensusMode(RobustMode):
                 continue
             self.stats.revisited += 1
             passed, loose = self._innovation(best, view, need=support)
-            if loose or not self._scale_known() or len(passed) < support:
+            if loose or not self._scale_known():
+                continue
+            if len(passed) < support and self._good_odds() and len(best) >= NEAR_SUPPORT * support:
+                passed = self._innovation(best, view, NEAR_MISS * self._scale, need=NEAR_SUPPORT * support)[0]
+                if len(passed) < NEAR_SUPPORT * support:
+                    continue
+                self.stats.near_misses += len(passed)
+            if len(passed) < support:
                 continue
             for index in passed:
                 self._accept(index)
