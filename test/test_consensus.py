@@ -861,12 +861,11 @@ def test_softening_at_the_end_lets_the_end_steps_look_again(monkeypatch):
 
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
     """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
-    PLAUSIBLE agree bounds), or within the bound along the map's least uncertain path, takes the
-    singles' innovation test again, once per accepted set, and goes in where the final map is
-    tight; one far beyond both is not tested (ais2klinik: 28 that expired alone against a loose
-    map went in, 60 -> 32 true rejected; 3 more within the path, x2.24 -> x1.18); none is tested
-    while the stream has shown fewer than LONE_ODDS accepted loop closures per rejected one (MIT +
-    1000 random: five short random outliers went in so)."""
+    PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and
+    goes in where the final map is tight; one far beyond is not tested (ais2klinik: 28 that
+    expired alone against a loose map went in, 60 -> 32 true rejected); none is tested while the
+    stream has shown fewer than LONE_ODDS accepted loop closures per rejected one (MIT + 1000
+    random: five short random outliers went in so)."""
     from robust_backend.core.edges import Edge, EdgeKind
     from robust_backend.robust.base import GraphView, LoopClosure
 
@@ -875,9 +874,7 @@ def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(mon
     for k in range(80):
         estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
     info = np.diag([1 / 0.01 ** 2] * 3)
-    # chi2 100: beyond agree (45), within PLAUSIBLE; 50 m off: beyond both; 1 m off: chi2 1e4, but
-    # within the 50 steps of odometry (3.5 m sd sideways)
-    for index, offset in ((0, 0.1), (1, 50.0), (2, 1.0)):
+    for index, offset in ((0, 0.1), (1, 1.0)):  # chi2 100: beyond agree (45), within PLAUSIBLE; chi2 1e4
         mode._add(LoopClosure(index, Edge(10, 60, gtsam.Pose2(50.0, offset, 0.0), info, EdgeKind.LOOP_CLOSURE)))
         mode._reject(index)
     view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
@@ -887,10 +884,10 @@ def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(mon
     assert mode._singles_final(view) == [] and tested == []  # outliers crowd the stream: not tested
     mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))  # the stream's odds now favour a true one
     mode._version += 1
-    assert mode._singles_final(view) == [] and tested == [[0], [2]]  # the final map is loose there
-    assert mode._singles_final(view) == [] and len(tested) == 2  # the same accepted set: not again
+    assert mode._singles_final(view) == [] and tested == [[0]]  # the final map is loose there
+    assert mode._singles_final(view) == [] and len(tested) == 1  # the same accepted set: not again
     mode._version += 1
     loose[0] = False
-    assert mode._singles_final(view) == [0]  # 0 tells the map's path 10 -> 60: 2, 0.9 m beside it, is not near now
-    assert [mode._state[i] for i in range(3)] == [State.ACCEPTED, State.REJECTED, State.REJECTED]
+    assert mode._singles_final(view) == [0]
+    assert mode._state[0] is State.ACCEPTED and mode._state[1] is State.REJECTED
     assert mode.stats.final_singles == 1

@@ -1093,14 +1093,12 @@ class ConsensusMode(RobustMode):
 
     def _alone(self, candidates: List[int], view: GraphView, need: int = 0) -> List[int]:
         """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
-        innovation test, each alone, where the map is tight: accepted. ``need``: 1 for the end's
-        re-test (:meth:`_innovation`), where one within the bound along the map's least uncertain
-        path is near too (:meth:`_within_path`)."""
+        innovation test, each alone, where the map is tight: accepted. ``need``: 1 for a re-test
+        (:meth:`_innovation`)."""
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
         taken = []
         for index, x in zip(candidates, chi2):
-            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate) \
-                    and not (need and self._within_path(index, view.estimate)):
+            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
                 continue
             passed, loose = self._innovation([index], view, need=need)
             if passed and not loose:
@@ -1132,19 +1130,6 @@ class ConsensusMode(RobustMode):
         error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
         between = odometry(self.chain, link.source, link.target)[1]
         return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
-
-    def _within_path(self, index: int, estimate: gtsam.Values) -> bool:
-        """Whether a loop closure passes the innovation test's bound with the covariance of the map's
-        least uncertain path between its ends (:mod:`.map_path`) in place of the marginal. That path
-        is one of the ways the map knows the relative pose, so its covariance bounds the marginal
-        from above: one beyond is beyond the innovation test too. At the end, at the lone odds, a
-        rejected one within takes that test, however far from the estimate against its own
-        covariance (ais2klinik's 3691 -> 5734, 330 -> 6671, 7656 -> 13884: chi2 34 - 78 against a
-        PLAUSIBLE gate of 23, innovation 0.3 - 0.9 of the bound)."""
-        link = self._links[index]
-        error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
-        path = self.paths.relative(link.source, link.target)[1]
-        return float(error @ np.linalg.solve(link.covariance + path, error)) <= self.single_bound * self._scale
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
