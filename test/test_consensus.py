@@ -417,20 +417,23 @@ def test_a_closed_group_is_revisited_against_the_final_map(monkeypatch):
     assert all(mode._state[i] is State.REJECTED for i in range(5, 9))  # the open group's own tests decide it
 
 
-@pytest.mark.parametrize("members, good_odds, taken", [(6, True, True), (5, True, False), (6, False, False)])
-def test_a_large_revisit_set_near_the_bound_goes_in_at_the_streams_lone_odds(monkeypatch, members, good_odds, taken):
+@pytest.mark.parametrize("members, good_odds, span, taken", [(6, True, 30, True), (5, True, 30, False),
+                                                           (6, False, 30, False), (6, True, 15, False)])
+def test_a_large_revisit_set_near_the_bound_goes_in_at_the_streams_lone_odds(monkeypatch, members, good_odds, span,
+                                                                              taken):
     """A closed group's consistent rejected set that fails the final map's innovation test, but
-    passes at NEAR_MISS times the bound, goes in at the end only with twice ``min_support`` members
-    and at the stream's lone odds (ais2klinik's nine 3071 -> 6204 .. at 2.5 - 2.7 times the bound,
-    a long loop's odometry drifting more than white noise at the graph's factor would; the false
-    groups' sets of the matrix fail at 15 times and more, where the odds are bad)."""
+    passes at NEAR_MISS times the bound, goes in at the end only with twice ``min_support`` members,
+    at the stream's lone odds and over a long loop (more than 2 windows; ais2klinik's nine 3071 ->
+    6204 .. at 2.5 - 2.7 times the bound, a long loop's odometry drifting more than white noise at
+    the graph's factor would; the false groups' sets of the matrix fail at 15 times and more, where
+    the odds are bad; Sphere2500 + 100 localgroup seed 1, short loops, took 6 false so)."""
     from robust_backend.robust.consensus import NEAR_MISS, Group
 
     mode = _mode_on_a_chain()
-    group = Group(0, [], [10, 10], [40, 40])
+    group = Group(0, [], [10, 10], [10 + span, 10 + span])
     mode._groups.append(group)
     for i in range(members):
-        _member(mode, i, 10 + i, 40 + i, 0.0, group)
+        _member(mode, i, 10 + i, 10 + span + i, 0.0, group)
         mode._reject(i)
     mode._accepted = 100 if good_odds else 10  # lone odds: 6 accepted per rejected
     scales = []
@@ -443,7 +446,7 @@ def test_a_large_revisit_set_near_the_bound_goes_in_at_the_streams_lone_odds(mon
     monkeypatch.setattr(mode, "_scale_known", lambda: True)
     assert mode._revisit(None) == (list(range(members)) if taken else [])
     assert mode.stats.near_misses == (members if taken else 0)
-    assert scales == ([None, NEAR_MISS * mode._scale] if good_odds and members >= 6 else [None])
+    assert scales == ([None, NEAR_MISS * mode._scale] if good_odds and members >= 6 and span > 20 else [None])
 
 
 def _closing_world(side: int = 150, run_to: int = 60, closing: int = 1):

@@ -685,10 +685,11 @@ class ConsensusMode(RobustMode):
         (ais2klinik outlier-free: 23 more true loop closures, objective x126.6 -> x96.7; the
         group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). At the stream's
         lone odds a set of NEAR_SUPPORT times ``min_support`` that fails goes in when that many pass
-        at NEAR_MISS times the bound: the marginal takes the odometry's error for white at the
-        graph's factor, and over a long loop a bias drifts more (ais2klinik's 3071 -> 6204 ..:
-        nine consistent ones at 2.5 - 2.7 times the bound; the false groups' sets of Ring,
-        RingCity, Manhattan, Sphere2500, City10000 + 1000 group at 15 - 1e5 times). One group a
+        at NEAR_MISS times the bound, over a long loop (more than 2 windows): the marginal takes
+        the odometry's error for white at the graph's factor, and over a long loop a bias drifts
+        more (ais2klinik's 3071 -> 6204 ..: nine consistent ones at 2.5 - 2.7 times the bound; the
+        false groups' sets of Ring, RingCity, Manhattan, Sphere2500, City10000 + 1000 group at 15 -
+        1e5 times; over short loops Sphere2500 + 100 localgroup seed 1 took 6 false). One group a
         round: the next is tested against the map with it."""
         support = self.config["consensus.min_support"]
         for g in self._groups:
@@ -705,7 +706,8 @@ class ConsensusMode(RobustMode):
             passed, loose = self._innovation(best, view, need=support)
             if loose or not self._scale_known():
                 continue
-            if len(passed) < support and self._good_odds() and len(best) >= NEAR_SUPPORT * support:
+            if len(passed) < support and self._good_odds() and len(best) >= NEAR_SUPPORT * support \
+                    and self._links[best[0]].target - self._links[best[0]].source > self.reach:  # a long loop
                 passed = self._innovation(best, view, NEAR_MISS * self._scale, need=NEAR_SUPPORT * support)[0]
                 if len(passed) < NEAR_SUPPORT * support:
                     continue
