@@ -26,7 +26,7 @@ them). Each update, for the loop closures whose keyframes are folded:
    of the pool and more than chance would make.
 6. **revisit**: at the end of the stream, closed groups whose rejected members hold a consistent
    set take the innovation test again against the final map, and go in where it is tight (a large
-   set at NEAR_MISS times the bound, where the stream shows few outliers); then a
+   set over a long loop at NEAR_MISS times the bound, where the stream shows few outliers); then a
    lone one (of the pool, or of a group whose consistent set stayed below ``min_support``) that
    passes where that map is still loose goes in, provisional, when the stream has shown few
    outliers (``LONE_ODDS`` accepted per rejected).
