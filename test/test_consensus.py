@@ -446,7 +446,7 @@ def test_a_large_revisit_set_near_the_bound_goes_in_at_the_streams_lone_odds(mon
     monkeypatch.setattr(mode, "_scale_known", lambda: True)
     assert mode._revisit(None) == (list(range(members)) if taken else [])
     assert mode.stats.near_misses == (members if taken else 0)
-    assert scales == ([None, NEAR_MISS * mode._scale] if good_odds and members >= 6 and span > 20 else [None])
+    assert scales == ([None, NEAR_MISS * mode._scale] if good_odds and members >= 6 and span > mode.reach else [None])
 
 
 def _closing_world(side: int = 150, run_to: int = 60, closing: int = 1):

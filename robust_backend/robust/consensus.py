@@ -1047,13 +1047,19 @@ class ConsensusMode(RobustMode):
             relative = self.paths.relative(rep.source, rep.target)[1]
         else:
             self._last_relative[(rep.source, rep.target)] = relative
+        return self._passing(members, relative, read, bound), self._loose(relative)
+
+    def _passing(self, members: List[int], relative: np.ndarray, read: Callable[[int], Any],
+                 bound: float) -> List[int]:
+        """The members whose error against the estimate, with their covariance plus ``relative``
+        (the relative pose's), is within ``bound``."""
         passed = []
         for index in members:
             link = self._links[index]
             error = self._error(link, read)
             if float(error @ np.linalg.solve(link.covariance + relative, error)) <= bound:
                 passed.append(index)
-        return passed, self._loose(relative)
+        return passed
 
     def _fails_again(self, members: List[int], rep: Link, read: Callable[[int], Any], bound: float,
                      need: int) -> bool:
@@ -1063,14 +1069,7 @@ class ConsensusMode(RobustMode):
         than that. The end's rounds re-test every closed group after each one that goes in; on
         cubicle + 1000 random each marginal takes 1 - 3 s, and 11 rounds of them took 509 s."""
         last = self._last_relative.get((rep.source, rep.target))
-        if last is None:
-            return False
-        passing = 0
-        for index in members:
-            link = self._links[index]
-            error = self._error(link, read)
-            passing += float(error @ np.linalg.solve(link.covariance + RETEST_SLACK * last, error)) <= bound
-        return passing < need
+        return last is not None and len(self._passing(members, RETEST_SLACK * last, read, bound)) < need
 
     def _loose(self, covariance: np.ndarray) -> bool:
         """A relative pose's translation standard deviation, at the graph's variance factor, above
