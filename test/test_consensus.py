@@ -637,6 +637,30 @@ def test_an_end_round_re_test_that_fails_at_a_looser_earlier_marginal_asks_no_ma
     assert abs(moved - moved_asking) < 1e-9, (moved, moved_asking)
 
 
+def test_softening_forgets_the_marginals_a_re_test_would_be_spared_by():
+    """A re-test is spared (decided without a marginal) when it fails at twice the marginal last
+    asked, which holds only while accepted loop closures can only shrink it. Softening puts a Huber
+    kernel on a loop closure (a weight of 0.02 is 50 times its covariance) and loosens the map by
+    any amount: the next re-test asks a fresh marginal (cubicle's 3700 -> 3702 passed only the
+    softened map; spared by the marginal before it, the map was x2.967 of the optimum's objective)."""
+    from robust_backend.evaluation.run import run_stream
+
+    world = synthetic.honest_grid_world(seed=1, scatter="heavy")  # 20 % of the loop closures 5x noisier
+    out = run_stream(robot_stream(world), "consensus", BackendSettings(dim=2), {})
+    mode, view = out.backend.mode, out.backend._view()
+    assert mode.stats.spared > 0 and mode._soft
+    failing = [i for i in mode._rejected if not mode._innovation([i], view)[0]]
+    assert failing
+    spared, marginals = mode.stats.spared, mode.stats.marginals
+    mode._innovation([failing[0]], view, need=1)
+    assert (mode.stats.spared, mode.stats.marginals) == (spared + 1, marginals)  # cached: no marginal
+    beyond = next(iter(mode._soft))
+    mode._soft.discard(beyond)  # as before its kernel: _soften puts it beyond its dof again
+    assert beyond in mode._soften(view).add
+    mode._innovation([failing[0]], view, need=1)
+    assert (mode.stats.spared, mode.stats.marginals) == (spared + 1, marginals + 1)  # asked again
+
+
 def test_revisits_agreeing_on_a_keyframe_go_in_though_outliers_crowd_their_groups():
     """As above, with three false loop closures beside each of the keyframe's five (ends one to three
     keyframes on, metres off): they join the revisits' groups, which then hold more rejected than

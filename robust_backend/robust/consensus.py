@@ -345,6 +345,8 @@ class ConsensusMode(RobustMode):
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
         soft = [i for i, c in zip(todo, chi2) if c > self.dof]
         self._soft.update(soft)
+        if soft:  # a kernel loosens the map: the marginals last asked no longer bound the next ones
+            self._last_relative.clear()
         self.stats.softened += len(soft)
         return Selection(add=list(soft), remove=list(soft))  # the same loop closure, its factor with the kernel
 
@@ -1065,8 +1067,10 @@ class ConsensusMode(RobustMode):
                      need: int) -> bool:
         """Whether fewer than ``need`` members pass the innovation test even with RETEST_SLACK times
         the marginal last asked for this pair of keyframes: accepted loop closures only shrink it,
-        so the test at the current map fails too unless softening or revocations loosened it more
-        than that. The end's rounds re-test every closed group after each one that goes in; on
+        so the test at the current map fails too. Softening and revocations loosen it by any
+        amount (a Huber weight of 0.02 is 50 times the covariance) and forget every cached one
+        (cubicle's 7423, 3700 -> 3702, passed only the softened map: x2.967 of the optimum's
+        objective while left out). The end's rounds re-test every closed group after each one that goes in; on
         cubicle + 1000 random each marginal takes 1 - 3 s, and 11 rounds of them took 509 s."""
         last = self._last_relative.get((rep.source, rep.target))
         return last is not None and len(self._passing(members, RETEST_SLACK * last, read, bound)) < need
@@ -1243,6 +1247,7 @@ class ConsensusMode(RobustMode):
         self.stats.revoked += len(group.accepted)
         for index in list(group.accepted):
             self._reject(index)
+        self._last_relative.clear()  # fewer loop closures: the marginals last asked no longer bound the next ones
 
     # ------------------------------------------------------------------ bookkeeping
     def _accept(self, index: int) -> None:
