@@ -167,21 +167,48 @@ def test_bad_parameters_are_clear_errors(params, message):
         make_mode("consensus", 2, params)
 
 
-def test_short_loops_everywhere_do_not_wait_for_ever():
-    """Sphere400: every loop closure spans 20 keyframes (a "short loop", which waits for the graph's
-    noise); outlier-free, consensus must still take all 380 (a wait without bound took 43)."""
+def _dataset_or_skip(name: str):
+    """A benchmark set of ../shared/datasets; the test skips, saying so, where it is not there (a
+    user's clone)."""
     from robust_backend.datasets import catalogue
-    from robust_backend.evaluation.run import run_stream
 
     try:
-        world = catalogue.load("sphere400")
+        return catalogue.load(name)
     except catalogue.DatasetNotFound as exc:
         if isinstance(exc, catalogue.UnknownDataset):
             raise
         pytest.skip(f"needs {exc}")
+
+
+def test_short_loops_everywhere_do_not_wait_for_ever():
+    """Sphere400: every loop closure spans 20 keyframes (a "short loop", which waits for the graph's
+    noise); outlier-free, consensus must still take all 380 (a wait without bound took 43)."""
+    from robust_backend.evaluation.run import run_stream
+
+    world = _dataset_or_skip("sphere400")
     out = run_stream(robot_stream(world), "consensus", BackendSettings(dim=3), {})
     assert out.result.loop_closures == 380
     assert out.result.accepted == 380
+
+
+def test_a_run_travelled_back_at_another_keyframe_rate_is_one_run():
+    """MIT Killian + 4 random outliers (noisy, seed 2): its last revisit, travelled back, closes
+    613 -> 753, 605 -> 762, 595 -> 776, 564 -> 791, each alone in its group; the first pass laid
+    keyframes twice as densely there, so the sum of the ends drifts by 16 over the last step. With
+    the drift allowed the newer ends' gap beside ``consensus.window`` the four are one run and go in
+    (the stream's odds, 16 accepted to 8 rejected, are short of the lone odds): all 20 true, none
+    false (before: 16 true, x4e7 of the optimum's objective)."""
+    from robust_backend.evaluation.run import run_stream
+    from robust_backend.evaluation.sources import dataset_input, with_outliers
+
+    world = _dataset_or_skip("mit")
+    trial = dataset_input(with_outliers(world, 4, "random", 10, False, 2), 4, "random", 2, 10)
+    out = run_stream(trial.stream, "consensus", BackendSettings(dim=2), {})
+    false = set(trial.stream.false_loop_closure_ordinals)
+    taken = {k for k, a in out.accepted.items() if a}
+    assert len(false) == 4 and not taken & false
+    assert len(taken) == 20, sorted(set(out.accepted) - taken - false)
+    assert out.backend.mode.stats.runs == 4
 
 
 def _overconfident_grid(outliers: int):

@@ -765,7 +765,8 @@ class ConsensusMode(RobustMode):
         ``consensus.min_support`` members: no set test ever saw them) that follow one another as a
         run, each end within RUN_GAP keyframes of the last one's, at one span (newer - older, a
         stretch travelled again the same way) or one sum (newer + older, travelled backwards),
-        within ``consensus.window``; the run's consistent set goes in as one revisit's would
+        within ``consensus.window`` plus the newer ends' gap (:meth:`_lone_runs`); the run's
+        consistent set goes in as one revisit's would
         (:meth:`_map_test`'s support: ``run_support`` where the map is loose, provisional), each
         member tested with its own marginal (a run's loops differ: 400 - 1120 steps in the test's
         world). A loose run goes in only while the stream has shown at most RUN_ODDS rejected loop
@@ -809,7 +810,10 @@ class ConsensusMode(RobustMode):
     def _lone_runs(self) -> List[List[int]]:
         """The rejected revisits (spanning more than 2 windows: short loops are where local outliers
         are) alone in their groups, chained into runs (:meth:`_runs_final`) in the order of their
-        newer ends, each joining the first run it continues."""
+        newer ends, each joining the first run it continues: at one span or one sum, whichever the
+        run's first two show (the nearer), drifting by at most ``consensus.window`` plus the newer
+        ends' gap, as where the two passes laid keyframes at different rates (MIT's 595 -> 776,
+        564 -> 791: 15 keyframes on, 31 back; the sum drifts by 16)."""
         support = self.config["consensus.min_support"]
         window = self.config["consensus.window"]
         lone = sorted((i for i in self._rejected
@@ -824,11 +828,13 @@ class ConsensusMode(RobustMode):
                 last = self._links[run[-1]]
                 if not 0 <= link.target - last.target <= RUN_GAP or abs(link.source - last.source) > RUN_GAP:
                     continue
-                forward = abs((link.target - link.source) - (last.target - last.source)) <= window
-                backward = abs((link.target + link.source) - (last.target + last.source)) <= window
-                if (ways[k] != -1 and forward) or (ways[k] != 1 and backward):
+                slack = window + (link.target - last.target)  # the two passes' keyframe rates may differ
+                drift = {1: abs((link.target - link.source) - (last.target - last.source)),  # one span
+                         -1: abs((link.target + link.source) - (last.target + last.source))}  # one sum
+                way = ways[k] or min(drift, key=drift.get)
+                if drift[way] <= slack:
                     run.append(index)
-                    ways[k] = ways[k] or (1 if forward else -1)
+                    ways[k] = way
                     break
             else:
                 runs.append([index])
