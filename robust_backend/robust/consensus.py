@@ -709,7 +709,7 @@ class ConsensusMode(RobustMode):
             if loose or not self._scale_known():
                 continue
             if len(passed) < support and self._good_odds() and len(best) >= NEAR_SUPPORT * support \
-                    and self._links[best[0]].target - self._links[best[0]].source > self.reach:  # a long loop
+                    and self._long(best[0]):
                 passed = self._innovation(best, view, NEAR_MISS * self._scale, need=NEAR_SUPPORT * support)[0]
                 if len(passed) < NEAR_SUPPORT * support:
                     continue
@@ -818,7 +818,7 @@ class ConsensusMode(RobustMode):
         window = self.config["consensus.window"]
         lone = sorted((i for i in self._rejected
                        if self._group_of[i].gap is None and len(self._group_of[i].members) < support
-                       and not self._group_of[i].accepted and self._links[i].target - self._links[i].source > self.reach),
+                       and not self._group_of[i].accepted and self._long(i)),
                       key=lambda i: (self._links[i].target, self._links[i].source))
         runs: List[List[int]] = []
         ways: List[Optional[int]] = []  # +1: one span, -1: one sum, None: one member so far
@@ -1076,10 +1076,17 @@ class ConsensusMode(RobustMode):
         so the test at the current map fails too. Softening and revocations loosen it by any
         amount (a Huber weight of 0.02 is 50 times the covariance) and forget every cached one
         (cubicle's 7423, 3700 -> 3702, passed only the softened map: x2.967 of the optimum's
-        objective while left out). The end's rounds re-test every closed group after each one that goes in; on
-        cubicle + 1000 random each marginal takes 1 - 3 s, and 11 rounds of them took 509 s."""
+        objective while left out). The end's rounds re-test every closed group after each one that
+        goes in; on cubicle + 1000 random each marginal takes 1 - 3 s, and 11 rounds of them took
+        509 s."""
         last = self._last_relative.get((rep.source, rep.target))
         return last is not None and len(self._passing(members, RETEST_SLACK * last, read, bound)) < need
+
+    def _long(self, index: int) -> bool:
+        """Whether a loop closure spans more than 2 windows (``reach``): a long loop, away from
+        where local outliers are."""
+        link = self._links[index]
+        return link.target - link.source > self.reach
 
     def _loose(self, covariance: np.ndarray) -> bool:
         """A relative pose's translation standard deviation, at the graph's variance factor, above
