@@ -851,6 +851,42 @@ def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch,
         assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(3))
 
 
+@pytest.mark.parametrize("crowded", [False, True])
+def test_a_loose_run_of_three_goes_in_where_rejected_ones_are_sparse(monkeypatch, crowded):
+    """Short of the lone odds, a sparse run of three that passes a loose map goes in where the
+    rejected loop closures are sparse over the keyframe pairs (SPARSE_BOX a box of 2 RUN_GAP + 1
+    keyframes at each end): ais2klinik + 1000 random (0.13 a box) kept its run 10166 -> 10574 ..
+    and its pair 4652 -> 5357 .. out, x51.6 of its optimum's objective (outlier-free x2.24). With
+    28 more rejected ones spread over the same 2001 keyframes (0.23 a box) it stays out."""
+    from robust_backend.robust.base import GraphView
+    from robust_backend.robust.consensus import RUN_GAP, SPARSE_BOX, Group
+
+    mode = _mode_on_a_chain(2001)
+    for index in range(3):  # one sum (450), travelled back, 15 keyframes apart
+        a, b = 200 - 15 * index, 250 + 15 * index
+        group = Group(len(mode._groups), [], [a, a], [b, b])
+        mode._groups.append(group)
+        _member(mode, index, a, b, 0.0, group)
+        mode._reject(index)
+    for index in range(3, 31 if crowded else 3):  # lone ones 61 keyframes apart: no run
+        a = 61 * index
+        group = Group(len(mode._groups), [], [a, a], [a + 400] * 2)
+        mode._groups.append(group)
+        _member(mode, index, a, a + 400, 5.0, group)
+        mode._reject(index)
+    mode._accepted = 10  # short of the lone odds, within the run odds
+    assert not mode._good_odds() and mode._run_odds()
+    box = len(mode._rejected) * (2 * RUN_GAP + 1) ** 2 / (2001 ** 2 / 2)
+    assert (box > SPARSE_BOX) == crowded and mode._few_outliers() == (not crowded)
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (list(members), True))  # a loose map
+    view = GraphView(odometry=[], estimate=gtsam.Values(), loop_closures={}, newest_keyframe=1999)
+    taken = mode._runs_final(view)
+    if crowded:
+        assert taken == [] and all(mode._state[i] is State.REJECTED for i in range(3))
+    else:
+        assert sorted(taken) == [0, 1, 2] and mode._group_of[0].provisional
+
+
 def test_a_short_loop_precise_where_its_odometry_is_loose_takes_the_innovation_test(monkeypatch):
     """A loop closure 2 keyframes apart stating information 1e8 across a chain whose odometry knows
     that direction to 0.5 m a step, 3 cm off the estimate (chi2 9e4 alone, far beyond PLAUSIBLE

@@ -28,8 +28,8 @@ them). Each update, for the loop closures whose keyframes are folded:
    set take the innovation test again against the final map, and go in where it is tight (a large
    set over a long loop at NEAR_MISS times the bound, where the stream shows few outliers); then a
    lone one (of the pool, or of a group whose consistent set stayed below ``min_support``) that
-   passes where that map is still loose goes in, provisional, when the stream has shown few
-   outliers (``LONE_ODDS`` accepted per rejected).
+   passes where that map is still loose goes in, provisional, when the stream has shown
+   ``LONE_ODDS`` accepted per rejected.
 7. **gaps**: loop closures across an unknown odometry step (an odometry gap's bridge, core.gaps)
    that no accepted one crosses yet form one group, open until a set of it goes in (the one-step
    guess is decided only by it); their cycles go along the map's paths on either side.
@@ -44,6 +44,10 @@ them). Each update, for the loop closures whose keyframes are folded:
 11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
    at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
    set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
+
+The end steps that take what no group's support vouches for (6.'s large set, a pair of one group,
+10., a run of three in 11.) do so where the stream shows few outliers: ``LONE_ODDS`` accepted per
+rejected, or rejected ones sparse over the keyframe pairs (SPARSE_BOX a box of 2 RUN_GAP + 1).
 
 Every bound is scaled by the variance factor the accepted graph shows (datasets state
 covariances far above their noise), never above ``consensus.noise_scale`` (1: the stated noise; the
@@ -151,10 +155,14 @@ PLAUSIBLE = 10.0
 SHORT_SPAN = 3
 #: Conflicting groups the map test may leave out in turn before it gives up on a set.
 MAX_CONFLICTS = 4
-#: A revisit's set at the stream's lone odds with NEAR_SUPPORT times ``consensus.min_support``
+#: A revisit's set, where the stream shows few outliers, with NEAR_SUPPORT times ``consensus.min_support``
 #: members goes in when that many pass the innovation test at NEAR_MISS times its bound (_revisit)
 NEAR_SUPPORT = 2
 NEAR_MISS = 4.0
+#: The end steps' prior holds where the stream has shown few outliers (_few_outliers): the lone odds,
+#: or at most this many rejected loop closures on average in a box of 2 RUN_GAP + 1 keyframes at each
+#: end (ais2klinik + 1000 random 0.13; City10000 + 1000 0.29, Manhattan + 1000 2.4, MIT + 1000 45)
+SPARSE_BOX = 0.2
 #: An end step's re-test asks iSAM2 for a marginal only where its loop closures could pass with
 #: this many times the marginal the same keyframes had when last asked (_fails_again)
 RETEST_SLACK = 2.0
@@ -685,8 +693,8 @@ class ConsensusMode(RobustMode):
         per accepted set; it goes in only where that map is tight. A group that expired against a
         loose map, before the loops around it were closed, is decided by the map that closed them
         (ais2klinik outlier-free: 23 more true loop closures, objective x126.6 -> x96.7; the
-        group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). At the stream's
-        lone odds a set of NEAR_SUPPORT times ``min_support`` that fails goes in when that many pass
+        group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). Where the stream
+        shows few outliers a set of NEAR_SUPPORT times ``min_support`` that fails goes in when that many pass
         at NEAR_MISS times the bound, over a long loop (more than 2 windows): the marginal takes
         the odometry's error for white at the graph's factor, and over a long loop a bias drifts
         more (ais2klinik's 3071 -> 6204 ..: nine consistent ones at 2.5 - 2.7 times the bound; the
@@ -708,7 +716,7 @@ class ConsensusMode(RobustMode):
             passed, loose = self._innovation(best, view, need=support)
             if loose or not self._scale_known():
                 continue
-            if len(passed) < support and self._good_odds() and len(best) >= NEAR_SUPPORT * support \
+            if len(passed) < support and self._few_outliers() and len(best) >= NEAR_SUPPORT * support \
                     and self._long(best[0]):
                 passed = self._innovation(best, view, NEAR_MISS * self._scale, need=NEAR_SUPPORT * support)[0]
                 if len(passed) < NEAR_SUPPORT * support:
@@ -729,6 +737,17 @@ class ConsensusMode(RobustMode):
         as a true one (MIT + 1000 random seed 1, perfect identities: five short ones went in alone
         again, all false)."""
         return self._accepted >= LONE_ODDS * (len(self._rejected) + 1)
+
+    def _few_outliers(self) -> bool:
+        """Whether the stream has shown few outliers, the prior of the end steps that take a set
+        no group's support vouches for (a near miss, a pair, a run of three, one alone again): the
+        lone odds (_good_odds), or rejected loop closures so sparse over the keyframe pairs that a
+        box of 2 RUN_GAP + 1 keyframes at each end holds SPARSE_BOX of them on average. Random
+        outliers that sparse rarely meet in one revisit's window, nor fall between two keyframes
+        the map puts at one place (ais2klinik + 1000 random: 0.13 a box, none of the 1000 within
+        PLAUSIBLE agree bounds of the final estimate; MIT + 1000 45, Manhattan + 1000 2.4)."""
+        keyframes = self.chain.newest() + 1
+        return self._good_odds() or len(self._rejected) * (2 * RUN_GAP + 1) ** 2 <= SPARSE_BOX * keyframes ** 2 / 2
 
     def _first_look(self, step: str) -> bool:
         """Whether an end step (singles, runs, pairs, shared) looks at this accepted set and these
@@ -751,7 +770,7 @@ class ConsensusMode(RobustMode):
         once, against the map of then; one alone in its group expired against a map that later
         loops tightened (ais2klinik's 4977 -> 5143: chi2 15.4 against an agree bound of 2.3, passing
         the final map's marginal; 28 such outlier-free)."""
-        if not self._good_odds() or not self._first_look("singles"):
+        if not self._few_outliers() or not self._first_look("singles"):
             return []
         todo = [i for i in self._rejected if not self._gap_guess(i)]
         if not todo:
@@ -772,8 +791,8 @@ class ConsensusMode(RobustMode):
         world). A loose run goes in only while the stream has shown at most RUN_ODDS rejected loop
         closures per accepted one: where random outliers crowd it, lone ones at one span pass each
         other's long cycles (MIT + 1000 random: six spanning 349 - 359 keyframes went in as a run).
-        At the lone odds (_good_odds, where a pair of one group goes in: _pairs_final) a loose run
-        needs only ``min_support`` (ais2klinik's 10166 -> 10574, 10131 -> 10606, 10102 -> 10634).
+        Where the stream shows few outliers (_few_outliers, where a pair of one group goes in:
+        _pairs_final) a loose run needs only ``min_support`` (ais2klinik's 10166 -> 10574, 10131 -> 10606, 10102 -> 10634).
         A revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
@@ -792,7 +811,7 @@ class ConsensusMode(RobustMode):
             tight = not any(tests[i][1] for i in passed) and self._scale_known()
             if not (tight or self._run_odds()):  # a loose run only where outliers do not crowd the stream
                 continue
-            if len(passed) < (support if tight or self._good_odds() else self.config["consensus.run_support"]):
+            if len(passed) < (support if tight or self._few_outliers() else self.config["consensus.run_support"]):
                 continue
             first = self._links[passed[0]]
             group = Group(len(self._groups), [], [first.source] * 2, [first.target] * 2, provisional=not tight)
@@ -870,7 +889,7 @@ class ConsensusMode(RobustMode):
         return []
 
     def _pairs_final(self, view: GraphView) -> List[int]:
-        """End of the stream, nothing else to take, at the stream's lone odds: two mutually
+        """End of the stream, nothing else to take, where the stream shows few outliers: two mutually
         consistent rejected loop closures of one closed group none of whose members went in (one
         short of ``consensus.min_support``) that both pass the innovation test against the final
         map go in, provisional where that map is loose (or its noise unknown). Where the map is
@@ -879,7 +898,7 @@ class ConsensusMode(RobustMode):
         few steps of odometry are rarely random (ais2klinik's 4652 -> 5357 / 4654 -> 5358, chi2 2870
         against the estimate of a map loose there, the full graph's objective x48 -> x16 with
         them). One pair a round."""
-        if not self._good_odds() or not self._first_look("pairs"):
+        if not self._few_outliers() or not self._first_look("pairs"):
             return []
         support = self.config["consensus.min_support"]
         for g in self._groups:
