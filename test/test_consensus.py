@@ -949,6 +949,41 @@ def test_softening_at_the_end_lets_the_end_steps_look_again(monkeypatch):
     assert mode._state[0] is State.ACCEPTED
 
 
+@pytest.mark.parametrize("crowded", [False, True])
+def test_alone_again_where_rejected_ones_are_sparse_looks_along_the_map_and_near_the_bound(monkeypatch, crowded):
+    """Where the rejected loop closures are sparse over the keyframe pairs (SPARSE_BOX), alone
+    again also tests one beyond PLAUSIBLE agree bounds that lies within the bound along the map's
+    least uncertain path (an upper bound of the marginal), and one over a long loop at NEAR_MISS
+    times the bound (ais2klinik outlier-free: 3691 -> 5734, 330 -> 6671, 7656 -> 13884 beyond the
+    gate, 7716 -> 13822 .. at 1.6 - 3.1 times the bound; x2.237 -> x1.000 of its optimum's
+    objective). With 30 more rejected ones far off the map (0.23 a box) neither is tested."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView, LoopClosure
+    from robust_backend.robust.consensus import NEAR_MISS
+
+    mode = _mode_on_a_chain(2001)
+    estimate = gtsam.Values()
+    for k in range(2001):
+        estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
+    info = np.diag([1 / 0.01 ** 2] * 3)
+    loops = [(10, 1500, 1.0), (600, 610, 1.0)]  # chi2 1e4, beyond PLAUSIBLE agree bounds: a long loop, a short one
+    loops += [(50 * i, 50 * i + 300, 1000.0) for i in range(3, 33)] if crowded else []
+    for index, (a, b, offset) in enumerate(loops):
+        mode._add(LoopClosure(index, Edge(a, b, gtsam.Pose2(float(b - a), offset, 0.0), info, EdgeKind.LOOP_CLOSURE)))
+        mode._reject(index)
+    mode._accepted = int(LONE_ODDS * (len(mode._rejected) + 1))  # the lone odds either way
+    assert mode._sparse() == (not crowded)
+    view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=2000)
+    tested = []
+    monkeypatch.setattr(mode, "_innovation", lambda members, view, scale=None, need=0: (tested.append((list(members), scale))
+                                                                               or (list(members), False)))
+    taken = mode._singles_final(view)
+    if crowded:
+        assert taken == [] and tested == []
+    else:
+        assert taken == [0, 1] and tested == [([0], NEAR_MISS * mode._scale), ([1], None)]
+
+
 def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(monkeypatch):
     """At the end of the stream a rejected loop closure the estimate nearly agrees with (within
     PLAUSIBLE agree bounds) takes the singles' innovation test again, once per accepted set, and

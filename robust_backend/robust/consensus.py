@@ -40,7 +40,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    the same place (pairwise cycles through the map's path between their other ends) go in
    together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
 10. **alone again**: at the end, a rejected loop closure near the estimate takes the singles' test
-   again against the final map (a revisit expired alone against a map later loops tightened).
+   again against the final map (a revisit expired alone against a map later loops tightened);
+   where rejected ones are sparse, also one near along the map's least uncertain path, and one
+   over a long loop at NEAR_MISS times the bound.
 11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
    at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
    set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
@@ -746,8 +748,13 @@ class ConsensusMode(RobustMode):
         outliers that sparse rarely meet in one revisit's window, nor fall between two keyframes
         the map puts at one place (ais2klinik + 1000 random: 0.13 a box, none of the 1000 within
         PLAUSIBLE agree bounds of the final estimate; MIT + 1000 45, Manhattan + 1000 2.4)."""
+        return self._good_odds() or self._sparse()
+
+    def _sparse(self) -> bool:
+        """Whether the rejected loop closures hold at most SPARSE_BOX on average in a box of 2
+        RUN_GAP + 1 keyframes at each end (_few_outliers): alone again looks further there (_alone)."""
         keyframes = self.chain.newest() + 1
-        return self._good_odds() or len(self._rejected) * (2 * RUN_GAP + 1) ** 2 <= SPARSE_BOX * keyframes ** 2 / 2
+        return len(self._rejected) * (2 * RUN_GAP + 1) ** 2 <= SPARSE_BOX * keyframes ** 2 / 2
 
     def _first_look(self, step: str) -> bool:
         """Whether an end step (singles, runs, pairs, shared) looks at this accepted set and these
@@ -1130,14 +1137,21 @@ class ConsensusMode(RobustMode):
 
     def _alone(self, candidates: List[int], view: GraphView, need: int = 0) -> List[int]:
         """The candidates near the estimate (chi2 within PLAUSIBLE agree bounds) that pass the
-        innovation test, each alone, where the map is tight: accepted. ``need``: 1 for a re-test
-        (:meth:`_innovation`)."""
+        innovation test, each alone, where the map is tight: accepted. ``need``: 1 for the end's
+        re-test (:meth:`_innovation`). There, where the rejected ones are sparse (_sparse), one
+        within the bound along the map's least uncertain path is near too (:meth:`_within_path`),
+        and one over a long loop passes at NEAR_MISS times the bound, as a revisit's large set does
+        (ais2klinik outlier-free: 3691 -> 5734, 330 -> 6671, 7656 -> 13884 beyond the gate; 7716 ->
+        13822, 3237 -> 6028, 5683 -> 6026 at 1.6 - 3.1 times the bound; x2.237 -> x1.000)."""
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in candidates])
+        sparse = bool(need) and self._sparse()
         taken = []
         for index, x in zip(candidates, chi2):
-            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate):
+            if x > PLAUSIBLE * self.agree_bound * self._scale and not self._plausible_short(index, view.estimate) \
+                    and not (sparse and self._within_path(index, view.estimate)):
                 continue
-            passed, loose = self._innovation([index], view, need=need)
+            scale = NEAR_MISS * self._scale if sparse and self._long(index) else None
+            passed, loose = self._innovation([index], view, scale, need=need)
             if passed and not loose:
                 self._accept(index)
                 taken.append(index)
@@ -1167,6 +1181,16 @@ class ConsensusMode(RobustMode):
         error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
         between = odometry(self.chain, link.source, link.target)[1]
         return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
+
+    def _within_path(self, index: int, estimate: gtsam.Values) -> bool:
+        """Whether a loop closure passes the innovation test's bound with the covariance of the map's
+        least uncertain path between its ends (:mod:`.map_path`) in place of the marginal. That path
+        is one of the ways the map knows the relative pose, so its covariance bounds the marginal
+        from above: one beyond is beyond the innovation test too."""
+        link = self._links[index]
+        error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
+        path = self.paths.relative(link.source, link.target)[1]
+        return float(error @ np.linalg.solve(link.covariance + path, error)) <= self.single_bound * self._scale
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
