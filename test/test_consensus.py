@@ -320,6 +320,16 @@ def _member(mode, index: int, a: int, b: int, offset: float, group) -> None:
     mode._group_of[index] = group
 
 
+def _rejected_alone(mode, index: int, a: int, b: int, offset: float = 0.0) -> None:
+    """A rejected loop closure a -> b alone in a group of its own, ``offset`` m off the chain sideways."""
+    from robust_backend.robust.consensus import Group
+
+    group = Group(len(mode._groups), [], [a, a], [b, b])
+    mode._groups.append(group)
+    _member(mode, index, a, b, offset, group)
+    mode._reject(index)
+
+
 def _conflict_over(accepted_offset: float, newcomer_offset: float):
     """One accepted loop closure 10 -> 60 and three newcomers 11 -> 61 .. 13 -> 63 of one group:
     what a conflict of the newcomers does, and whether the accepted one stays."""
@@ -829,15 +839,11 @@ def test_a_loose_run_of_three_goes_in_only_at_the_streams_lone_odds(monkeypatch,
     run odds alone, where a loose run needs ``run_support`` (4): ais2klinik's 10166 -> 10574,
     10131 -> 10606, 10102 -> 10634, travelled back, stayed out (objective x15.2 -> x10.7 with them)."""
     from robust_backend.robust.base import GraphView
-    from robust_backend.robust.consensus import LONE_ODDS, RUN_ODDS, Group
+    from robust_backend.robust.consensus import LONE_ODDS, RUN_ODDS
 
     mode = _mode_on_a_chain(301)
     for index in range(3):  # one sum (450), travelled back, 15 keyframes apart
-        a, b = 200 - 15 * index, 250 + 15 * index
-        group = Group(len(mode._groups), [], [a, a], [b, b])
-        mode._groups.append(group)
-        _member(mode, index, a, b, 0.0, group)
-        mode._reject(index)
+        _rejected_alone(mode, index, 200 - 15 * index, 250 + 15 * index)
     mode._accepted = accepted  # as if so many had gone in before
     assert len(mode._rejected) + 1 <= RUN_ODDS * (accepted + 1)  # both at the run odds
     assert (accepted >= LONE_ODDS * (len(mode._rejected) + 1)) == (accepted == 24)
@@ -859,21 +865,13 @@ def test_a_loose_run_of_three_goes_in_where_rejected_ones_are_sparse(monkeypatch
     and its pair 4652 -> 5357 .. out, x51.6 of its optimum's objective (outlier-free x2.24). With
     28 more rejected ones spread over the same 2001 keyframes (0.23 a box) it stays out."""
     from robust_backend.robust.base import GraphView
-    from robust_backend.robust.consensus import RUN_GAP, SPARSE_BOX, Group
+    from robust_backend.robust.consensus import RUN_GAP, SPARSE_BOX
 
     mode = _mode_on_a_chain(2001)
     for index in range(3):  # one sum (450), travelled back, 15 keyframes apart
-        a, b = 200 - 15 * index, 250 + 15 * index
-        group = Group(len(mode._groups), [], [a, a], [b, b])
-        mode._groups.append(group)
-        _member(mode, index, a, b, 0.0, group)
-        mode._reject(index)
+        _rejected_alone(mode, index, 200 - 15 * index, 250 + 15 * index)
     for index in range(3, 31 if crowded else 3):  # lone ones 61 keyframes apart: no run
-        a = 61 * index
-        group = Group(len(mode._groups), [], [a, a], [a + 400] * 2)
-        mode._groups.append(group)
-        _member(mode, index, a, a + 400, 5.0, group)
-        mode._reject(index)
+        _rejected_alone(mode, index, 61 * index, 61 * index + 400, 5.0)
     mode._accepted = 10  # short of the lone odds, within the run odds
     assert not mode._good_odds() and mode._run_odds()
     box = len(mode._rejected) * (2 * RUN_GAP + 1) ** 2 / (2001 ** 2 / 2)
