@@ -696,8 +696,8 @@ class ConsensusMode(RobustMode):
         loose map, before the loops around it were closed, is decided by the map that closed them
         (ais2klinik outlier-free: 23 more true loop closures, objective x126.6 -> x96.7; the
         group outliers of Ring, RingCity and Manhattan + 1000 all fail it again). Where the stream
-        shows few outliers a set of NEAR_SUPPORT times ``min_support`` that fails goes in when that many pass
-        at NEAR_MISS times the bound, over a long loop (more than 2 windows): the marginal takes
+        shows few outliers a set of NEAR_SUPPORT times ``min_support`` that fails goes in when
+        that many pass at NEAR_MISS times the bound, over a long loop (more than 2 windows): the marginal takes
         the odometry's error for white at the graph's factor, and over a long loop a bias drifts
         more (ais2klinik's 3071 -> 6204 ..: nine consistent ones at 2.5 - 2.7 times the bound; the
         false groups' sets of Ring, RingCity, Manhattan, Sphere2500, City10000 + 1000 group at 15 -
@@ -799,7 +799,8 @@ class ConsensusMode(RobustMode):
         closures per accepted one: where random outliers crowd it, lone ones at one span pass each
         other's long cycles (MIT + 1000 random: six spanning 349 - 359 keyframes went in as a run).
         Where the stream shows few outliers (_few_outliers, where a pair of one group goes in:
-        _pairs_final) a loose run needs only ``min_support`` (ais2klinik's 10166 -> 10574, 10131 -> 10606, 10102 -> 10634).
+        _pairs_final) a loose run needs only ``min_support`` (ais2klinik's 10166 -> 10574, 10131 ->
+        10606, 10102 -> 10634).
         A revisit whose loop closures come every 14 - 56 keyframes (ais2klinik: 7765 -> 13777,
         7755 -> 13787, 7734 -> 13805 ..) never shares a group, whose ends lie within one window.
         One run a round, the runs built once per accepted set."""
