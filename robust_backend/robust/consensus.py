@@ -1179,9 +1179,9 @@ class ConsensusMode(RobustMode):
         link = self._links[index]
         if link.target - link.source > SHORT_SPAN:
             return False
-        error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
         between = odometry(self.chain, link.source, link.target)[1]
-        return float(error @ np.linalg.solve(link.covariance + between, error)) <= PLAUSIBLE * self.agree_bound * self._scale
+        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        return bool(self._passing([index], between, read, PLAUSIBLE * self.agree_bound * self._scale))
 
     def _within_path(self, index: int, estimate: gtsam.Values) -> bool:
         """Whether a loop closure passes the innovation test's bound with the covariance of the map's
@@ -1189,9 +1189,9 @@ class ConsensusMode(RobustMode):
         is one of the ways the map knows the relative pose, so its covariance bounds the marginal
         from above: one beyond is beyond the innovation test too."""
         link = self._links[index]
-        error = self._error(link, estimate.atPose2 if self.dim == 2 else estimate.atPose3)
         path = self.paths.relative(link.source, link.target)[1]
-        return float(error @ np.linalg.solve(link.covariance + path, error)) <= self.single_bound * self._scale
+        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        return bool(self._passing([index], path, read, self.single_bound * self._scale))
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
