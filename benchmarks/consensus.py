@@ -2,13 +2,16 @@
 
 Every trial runs in a fresh process (spawned: its peak RSS is its own), one after the other; the
 speed ratios are against `gauss` on the outlier-free stream of the same set, measured in the same
-run (issue 22 asks consensus <= 2x it, and below the batch solve). The batch baseline is what a
-user who re-solves the whole file once would run: odometry as Gaussian factors, every loop
-closure (outliers included) with GTSAM's DCS kernel (Phi 1), Levenberg-Marquardt from the
-odometry guess. Prints one JSON object {"sets": [{"set", "outliers", "policy", "seed", "rows": [...]}]}.
+run (issue 22 asks consensus <= 2x it, and below the batch solve). This machine's timings swing by
+a third from one run to the next (City10000 + 1000, consensus, the same code: 69.5 s in one run,
+58.3 s ten minutes later): ``--repeat N`` runs every trial N times, interleaved, and keeps each
+one's fastest run. The batch baseline is what a user who re-solves the whole file once would run:
+odometry as Gaussian factors, every loop closure (outliers included) with GTSAM's DCS kernel (Phi
+1), Levenberg-Marquardt from the odometry guess. Prints one JSON object {"sets": [{"set",
+"outliers", "policy", "seed", "repeat", "rows": [...]}]}.
 
     python benchmarks/consensus.py [--sets manhattan city10000] [--outliers 1000] [--policy random]
-                                   [--seed 1] [--modes consensus sc dcs] [--no-batch]
+                                   [--seed 1] [--modes consensus sc dcs] [--no-batch] [--repeat 3]
 """
 from __future__ import annotations
 
@@ -91,19 +94,38 @@ def _in_child(fn, *args) -> Dict[str, Any]:
         return pool.apply(fn, args)
 
 
-def run_set(name: str, outliers: int, policy: str, seed: int, modes: List[str], batch: bool) -> Dict[str, Any]:
-    rows = [_in_child(_mode_trial, name, "gauss", 0, policy, seed)]
-    print(f"{name}: gauss outlier-free {rows[0]['time_s']} s", file=sys.stderr, flush=True)
-    for mode in modes:
-        rows.append(_in_child(_mode_trial, name, mode, outliers, policy, seed))
-        print(f"{name}: {mode} {rows[-1]['rmse_m']} m {rows[-1]['time_s']} s", file=sys.stderr, flush=True)
+def _fastest(runs: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """One trial's repeats as one row: the fastest run's (timeit's rule: the least disturbed by
+    whatever else the machine ran), with every run's time beside it. The runs are deterministic,
+    so their outcomes must agree; one that does not is an error, not noise."""
+    best = min(runs, key=lambda r: r["time_s"])
+    outcome = [{k: v for k, v in r.items() if k in ("rmse_m", "precision", "recall", "false_accepted", "true_rejected")}
+               for r in runs]
+    if any(o != outcome[0] for o in outcome):
+        raise RuntimeError(f"{best['mode']}: repeated runs disagree: {outcome}")
+    return dict(best, times_s=[r["time_s"] for r in runs])
+
+
+def run_set(name: str, outliers: int, policy: str, seed: int, modes: List[str], batch: bool,
+            repeat: int = 1) -> Dict[str, Any]:
+    """Each trial ``repeat`` times, the trials interleaved (gauss, the modes, batch; again), so that a
+    spell of load on the machine falls on all of them rather than on one."""
+    trials = [("gauss", lambda: _in_child(_mode_trial, name, "gauss", 0, policy, seed))]
+    trials += [(mode, lambda mode=mode: _in_child(_mode_trial, name, mode, outliers, policy, seed)) for mode in modes]
     if batch:
-        rows.append(_in_child(_batch_trial, name, outliers, policy, seed))
-        print(f"{name}: batch LM + DCS {rows[-1]['rmse_m']} m {rows[-1]['time_s']} s", file=sys.stderr, flush=True)
+        trials.append(("batch LM + DCS", lambda: _in_child(_batch_trial, name, outliers, policy, seed)))
+    runs: Dict[str, List[Dict[str, Any]]] = {label: [] for label, _ in trials}
+    for round_ in range(repeat):
+        for label, trial in trials:
+            runs[label].append(trial())
+            row = runs[label][-1]
+            print(f"{name}: {label} {row['rmse_m']} m {row['time_s']} s (run {round_ + 1} of {repeat})",
+                  file=sys.stderr, flush=True)
+    rows = [_fastest(runs[label]) for label, _ in trials]
     base = rows[0]["time_s"] or 1e-9
     for row in rows:
         row["time_vs_gauss_clean"] = round(row["time_s"] / base, 2)
-    return {"set": name, "outliers": outliers, "policy": policy, "seed": seed, "rows": rows}
+    return {"set": name, "outliers": outliers, "policy": policy, "seed": seed, "repeat": repeat, "rows": rows}
 
 
 def main(argv=None) -> int:
@@ -114,8 +136,13 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--modes", nargs="+", default=["consensus", "sc", "dcs"])
     p.add_argument("--no-batch", action="store_true", help="leave out the batch LM + DCS baseline")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="run every trial this many times, interleaved; each row is its fastest run (times_s: all)")
     args = p.parse_args(argv)
-    sets = [run_set(name, args.outliers, args.policy, args.seed, args.modes, not args.no_batch) for name in args.sets]
+    if args.repeat < 1:
+        p.error("--repeat must be at least 1")
+    sets = [run_set(name, args.outliers, args.policy, args.seed, args.modes, not args.no_batch, args.repeat)
+            for name in args.sets]
     print(json.dumps({"sets": sets}, indent=1))
     return 0
 
