@@ -590,6 +590,24 @@ def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
     assert position_rmse(on.poses(), truth) < 0.97 * position_rmse(off.poses(), truth)
 
 
+def test_the_variance_factor_reads_the_graph_chi2_gtsam_would_compute():
+    """In 2D the mode sums the graph's chi2 from its own residual rows (vectorised, not GTSAM's
+    error over every factor at every step): the same number GTSAM gives for the graph iSAM2 holds,
+    with the softened loop closures' Huber loss, and a wrong row (one odometry step's information
+    doubled) shows."""
+    world = synthetic.honest_grid_world(seed=2, scatter="biased")
+    backend = Backend(make_mode("consensus", 2), BackendSettings(dim=2))
+    backend.run(robot_stream(world).edges)
+    mode, view = backend.mode, backend._view()
+    assert mode.stats.softened > 20
+    gtsam_chi2 = 2.0 * view.factors().error(view.estimate)
+    assert mode._graph_chi2(view) == pytest.approx(gtsam_chi2, rel=1e-9)
+    row = mode._odometry_residuals.row_of[len(view.odometry) // 2]
+    mode._odometry_residuals._info.view()[row] *= 2.0
+    mode._odometry_residuals._cache_estimate = None
+    assert mode._graph_chi2(view) > gtsam_chi2 * (1 + 1e-6)
+
+
 def _glitched_grid(offset: float = 0.8, seed: int = 2):
     """synthetic_grid with one keyframe's odometry off: the steps into and out of the keyframe that
     five revisits close onto (68: loop closures to 83, 180, 203, 285, 685) both claim it ``offset``

@@ -271,6 +271,8 @@ class ConsensusMode(RobustMode):
         self.chain = OdometryChain(dim, {"rrr.chi2_quantile": self.quantile})  # dead reckoning, composed odometry
         self.paths = MapPaths(self.chain)
         self.residuals = Residuals(dim)  # every registered loop closure
+        # the odometry by its position in view.odometry, for the variance factor (2D: _graph_chi2)
+        self._odometry_residuals = Residuals(dim) if dim == 2 else None
         self.stats = Stats()
         self._synced = 0
         self._links: Dict[int, Link] = {}
@@ -389,13 +391,32 @@ class ConsensusMode(RobustMode):
         if view.factors is None:
             return
         try:
-            chi2 = 2.0 * view.factors().error(view.estimate)
-        except RuntimeError:
+            chi2 = self._graph_chi2(view)
+        except (RuntimeError, KeyError):  # a key not in the estimate
             return
         prior = self.config["consensus.scale_prior_dof"]
         redundancy = self.dof * len(self._in_graph)
         ceiling = self._noise_scale
         self._scale = min(ceiling, max(SCALE_FLOOR, (chi2 + prior * ceiling) / (redundancy + prior)))
+
+    def _graph_chi2(self, view: GraphView) -> float:
+        """The graph's chi2 at the estimate, twice GTSAM's error of its factors: the odometry and
+        the accepted loop closures, Huber's loss where softened (the first keyframe's prior, ~0, is
+        left out). In 2D from the residual rows, vectorised: GTSAM's error over City10000's 21000
+        factors at every step was 8 s of the mode's 23 s there (cProfile, + 1000 random). The rows
+        hold the odometry's stated information, where the graph may hold a solver fault's unit
+        fallback (core.graph): the variance factor is that of the stated noise. In 3D GTSAM's."""
+        if self._odometry_residuals is None:
+            return 2.0 * view.factors().error(view.estimate)
+        chi2 = float(np.sum(self._odometry_residuals.chi2(view.estimate)))
+        taken = sorted(self._in_graph)
+        loops = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in taken])
+        if self._soft:
+            k = math.sqrt(self.dof)  # _huber's
+            soft = np.fromiter((i in self._soft for i in taken), dtype=bool, count=len(taken))
+            beyond = soft & (loops > k * k)
+            loops = np.where(beyond, 2.0 * k * np.sqrt(loops) - k * k, loops)
+        return chi2 + float(np.sum(loops))
 
     def _scale_known(self) -> bool:
         """The variance factor rests on the graph (the accepted loop closures' redundancy reached
@@ -422,6 +443,8 @@ class ConsensusMode(RobustMode):
         """Take the odometry the graph folded since the last call; note the unknown steps."""
         for edge in view.odometry[self._synced:]:
             self.chain.add_odometry(edge)
+            if self._odometry_residuals is not None:
+                self._odometry_residuals.add_edge(self._synced, edge)
             self._synced += 1
             # unknown in every direction (its information's trace): cubicle's odometry has 392 steps
             # with one direction near null (eigenvalue 1e-9), which are not gaps

@@ -14,6 +14,7 @@ from typing import Dict, List
 import gtsam
 import numpy as np
 
+from ..core.edges import Edge
 from .base import LoopClosure, between_factor, gaussian_noise, pose_key
 
 _POSE_CHR = ord("x")
@@ -25,6 +26,17 @@ def pose_rows(estimate: gtsam.Values) -> np.ndarray:
     keys = np.asarray(estimate.keys(), dtype=np.int64)
     keys = keys[(keys >> 56) == _POSE_CHR]
     return np.sort(keys & _INDEX_MASK)
+
+
+_table: list = [None, None, None]  # (estimate, its poses, their keyframe ids): the last one asked
+
+
+def pose_table(estimate: gtsam.Values) -> tuple:
+    """``extractPose2`` of ``estimate`` and its keyframe ids (pose_rows), kept for the last estimate
+    asked: consensus reads its loop closures' and its odometry's rows at the same estimate."""
+    if _table[0] is not estimate:
+        _table[:] = [estimate, gtsam.utilities.extractPose2(estimate), pose_rows(estimate)]
+    return _table[1], _table[2]
 
 
 def se2_log_errors(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -87,12 +99,16 @@ class Residuals:
 
     def add(self, lc: LoopClosure) -> int:
         """Register a loop closure (idempotent); returns its row."""
-        row = self.row_of.get(lc.index)
+        return self.add_edge(lc.index, lc.edge)
+
+    def add_edge(self, index: int, e: Edge) -> int:
+        """Register any between edge under ``index`` (idempotent; consensus keeps its odometry so);
+        returns its row."""
+        row = self.row_of.get(index)
         if row is not None:
             return row
-        e = lc.edge
         row = len(self)
-        self.row_of[lc.index] = row
+        self.row_of[index] = row
         self._source.append(e.source)
         self._target.append(e.target)
         if self.dim == 2:
@@ -126,8 +142,7 @@ class Residuals:
 
     def _chi2_se2(self, estimate: gtsam.Values) -> np.ndarray:
         source, target, z, info = self._source.view(), self._target.view(), self._z.view(), self._info.view()
-        poses = gtsam.utilities.extractPose2(estimate)
-        ids = pose_rows(estimate)
+        poses, ids = pose_table(estimate)
         rows_i = np.searchsorted(ids, source)
         rows_j = np.searchsorted(ids, target)
         if len(ids) != len(poses) or np.any(rows_i >= len(ids)) or np.any(rows_j >= len(ids)) \
