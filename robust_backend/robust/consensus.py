@@ -264,7 +264,8 @@ class ConsensusMode(RobustMode):
         self.dof = tangent_dim(dim)
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
-        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof))  # _soften's kernel
+        self._huber_k = math.sqrt(self.dof)
+        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(self._huber_k)  # _soften's kernel
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -412,7 +413,7 @@ class ConsensusMode(RobustMode):
         taken = sorted(self._in_graph)
         loops = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in taken])
         if self._soft:
-            k = math.sqrt(self.dof)  # _huber's
+            k = self._huber_k
             soft = np.fromiter((i in self._soft for i in taken), dtype=bool, count=len(taken))
             beyond = soft & (loops > k * k)
             loops = np.where(beyond, 2.0 * k * np.sqrt(loops) - k * k, loops)

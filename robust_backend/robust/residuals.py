@@ -1,4 +1,5 @@
-"""Squared Mahalanobis errors of many loop closures at one estimate, computed in one go.
+"""Squared Mahalanobis errors of many loop closures (or other between edges: consensus's odometry)
+at one estimate, computed in one go.
 
 MM re-selects its mixture components and DCS reports its scale for *every* loop closure after
 *every* update; a Python loop over thousands of factors per update would cost as much as the
