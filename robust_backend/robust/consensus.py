@@ -264,8 +264,7 @@ class ConsensusMode(RobustMode):
         self.dof = tangent_dim(dim)
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
-        self._huber_k = math.sqrt(self.dof)
-        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(self._huber_k)  # _soften's kernel
+        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof))  # _soften's kernel
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -412,11 +411,9 @@ class ConsensusMode(RobustMode):
         chi2 = float(np.sum(self._odometry_residuals.chi2(view.estimate)))
         taken = sorted(self._in_graph)
         loops = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in taken])
-        if self._soft:
-            k = self._huber_k
-            soft = np.fromiter((i in self._soft for i in taken), dtype=bool, count=len(taken))
-            beyond = soft & (loops > k * k)
-            loops = np.where(beyond, 2.0 * k * np.sqrt(loops) - k * k, loops)
+        for n, index in enumerate(taken):
+            if index in self._soft:  # the kernel's own loss (a few hundred at most, at the end)
+                loops[n] = 2.0 * self._huber.loss(math.sqrt(loops[n]))
         return chi2 + float(np.sum(loops))
 
     def _scale_known(self) -> bool:
@@ -536,7 +533,7 @@ class ConsensusMode(RobustMode):
         rows = [self.residuals.row_of[i] for i in candidates]
         chi2 = self.residuals.chi2_rows(estimate, rows)
         touched = self._touched_ordinals()
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        read = self._reader(estimate)
         scale = self.config["consensus.agree_scale"]
         reach = self.reach
         waits = self._waits(final)
@@ -1096,7 +1093,7 @@ class ConsensusMode(RobustMode):
         caller needs (an end step's re-test); fewer pass even with RETEST_SLACK times the marginal
         this pair of keyframes had when last asked, and none is asked (:meth:`_fails_again`)."""
         rep = self._links[members[len(members) // 2]]
-        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        read = self._reader(view.estimate)
         bound = self.single_bound * (scale or self._scale)
         if need and self._fails_again(members, rep, read, bound, need):
             self.stats.spared += 1
@@ -1182,6 +1179,10 @@ class ConsensusMode(RobustMode):
                 taken.append(index)
         return taken
 
+    def _reader(self, estimate: gtsam.Values) -> Callable[[int], Any]:
+        """The estimate's pose by key (atPose2 / atPose3): what _error and the tests read."""
+        return estimate.atPose2 if self.dim == 2 else estimate.atPose3
+
     def _error(self, link: Link, read: Callable[[int], Any]) -> np.ndarray:
         """A link's measurement against the estimate (``read``: its atPose2 / atPose3), in the
         tangent space of the measurement: what agree, the innovation test and _plausible_short weigh."""
@@ -1204,7 +1205,7 @@ class ConsensusMode(RobustMode):
         if link.target - link.source > SHORT_SPAN:
             return False
         between = odometry(self.chain, link.source, link.target)[1]
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        read = self._reader(estimate)
         return bool(self._passing([index], between, read, PLAUSIBLE * self.agree_bound * self._scale))
 
     def _within_path(self, index: int, estimate: gtsam.Values) -> bool:
@@ -1214,7 +1215,7 @@ class ConsensusMode(RobustMode):
         from above: one beyond is beyond the innovation test too."""
         link = self._links[index]
         path = self.paths.relative(link.source, link.target)[1]
-        read = estimate.atPose2 if self.dim == 2 else estimate.atPose3
+        read = self._reader(estimate)
         return bool(self._passing([index], path, read, self.single_bound * self._scale))
 
     def _step_length(self) -> float:
@@ -1241,7 +1242,7 @@ class ConsensusMode(RobustMode):
         except RuntimeError:
             return None
         self.stats.marginals += 1
-        read = view.estimate.atPose2 if self.dim == 2 else view.estimate.atPose3
+        read = self._reader(view.estimate)
         to_target = -read(ka).between(read(kb)).inverse().AdjointMap()  # d(xa^-1 xb) / d xa
         aa, ab, bb = joint.at(ka, ka), joint.at(ka, kb), joint.at(kb, kb)
         return to_target @ aa @ to_target.T + to_target @ ab + ab.T @ to_target.T + bb
