@@ -74,10 +74,15 @@ def _graph(odometry: Sequence[Edge], loops: Sequence[Edge], soft: Set[int], kern
     return graph
 
 
-def _chi2(values: gtsam.Values, e: Edge) -> float:
+def _whitened(values: gtsam.Values, e: Edge) -> np.ndarray:
+    """The loop closure's residual at ``values`` in units of its stated sd (L^T r, information = L L^T)."""
     predicted = values.atPose2(pose_key(e.source)).between(values.atPose2(pose_key(e.target)))
     r = gtsam.Pose2.Logmap(e.measurement.between(predicted))
-    return float(r @ np.asarray(e.information, dtype=float) @ r)
+    return np.linalg.cholesky(np.asarray(e.information, dtype=float)).T @ r
+
+
+def _chi2(values: gtsam.Values, e: Edge) -> float:
+    return float(np.sum(_whitened(values, e) ** 2))
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Values:
@@ -163,7 +168,8 @@ def _clusters(loops: Sequence[Edge], reach: int = 60) -> List[List[int]]:
 
 def clusters(name: str) -> Dict:
     """Where huber_dof's softening gains or costs on a real set: per run of consensus's accepted loop
-    closures, the mean aligned error with that run alone left Gaussian."""
+    closures, the mean aligned error with that run alone left Gaussian, and its members' chi2 and
+    mean whitened residual at the Gaussian optimum."""
     trial, odometry, chosen, keyframes = _accepted(name)
     ate = lambda v: ate_statistics(poses_of(v, keyframes, 2), trial.ground_truth)["mean_m"]  # noqa: E731
     guess = batch_problem(list(odometry), 2, BackendSettings().prior_sigma)[1]
@@ -179,6 +185,9 @@ def clusters(name: str) -> Dict:
                      "newer": [min(chosen[m].newer for m in members), max(chosen[m].newer for m in members)],
                      "members": len(members), "softened": len(soft & set(members)),
                      "max_chi2_gaussian": round(max(_chi2(base, chosen[m]) for m in members), 1),
+                     "mean_chi2_gaussian": round(float(np.mean([_chi2(base, chosen[m]) for m in members])), 1),
+                     # near 0 when the members disagree among themselves, not pull one way together
+                     "mean_whitened_residual": [round(float(x), 2) for x in np.mean([_whitened(base, chosen[m]) for m in members], axis=0)],
                      "ate_mean_m_left_gaussian": round(ate(kept), 3)})
     return {"set": name, "accepted": len(chosen), "gauss": round(ate(base), 3), "huber_dof": round(ate(soft_all), 3),
             "softened": len(soft), "runs": rows}
