@@ -3,7 +3,7 @@
 The mode's end-of-stream step, in batch (GTSAM Levenberg-Marquardt): from the Gaussian optimum of
 the odometry and a set of loop closures, those whose chi2 exceeds a threshold get a kernel, three
 rounds (the moved estimate puts more beyond), then the same factors from the odometry guess, the
-lower objective kept (the Backend's final restart). Two uses:
+lower objective kept (the Backend's final restart). Three uses:
 
     python benchmarks/soften.py worlds [--seeds 12]           # grid worlds with honest covariances
     python benchmarks/soften.py real bicocca/0.600 bovisa06   # consensus's accepted set on real sets
@@ -156,13 +156,16 @@ def real(names: List[str]) -> Dict:
 
 
 def _clusters(loops: Sequence[Edge], reach: int = 60) -> List[List[int]]:
-    """Loop closures in arrival order grouped into runs: a member within ``reach`` keyframes of an
-    earlier member at both ends."""
+    """Loop closures, by their newer keyframe, grouped into runs: a member within ``reach`` keyframes
+    of an earlier member at both ends."""
     clusters: List[List[int]] = []
     for k in sorted(range(len(loops)), key=lambda k: loops[k].newer):
         near = lambda m: abs(loops[m].older - loops[k].older) <= reach and abs(loops[m].newer - loops[k].newer) <= reach  # noqa: E731
         home = next((c for c in clusters if any(near(m) for m in c)), None)
-        (home.append(k) if home is not None else clusters.append([k]))
+        if home is None:
+            clusters.append([k])
+        else:
+            home.append(k)
     return clusters
 
 
