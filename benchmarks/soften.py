@@ -89,11 +89,16 @@ def _solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Valu
     return gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
 
 
+def _gaussian(odometry: Sequence[Edge], loops: Sequence[Edge]) -> Tuple[gtsam.Values, gtsam.Values]:
+    """The odometry guess (composed along it) and the Gaussian optimum of odometry + ``loops``."""
+    guess = batch_problem(list(odometry), 2, BackendSettings().prior_sigma)[1]
+    return guess, _solve(_graph(odometry, loops, set(), None), guess)
+
+
 def softened(odometry: Sequence[Edge], loops: Sequence[Edge]) -> Dict[str, gtsam.Values]:
     """The Gaussian optimum ("gauss") and each variant's (rounds from it; the odometry start kept
     when its objective is lower, as the Backend's final restart)."""
-    guess = batch_problem(list(odometry), 2, BackendSettings().prior_sigma)[1]  # composed along odometry
-    base = _solve(_graph(odometry, loops, set(), None), guess)
+    guess, base = _gaussian(odometry, loops)
     chi2 = np.array([_chi2(base, e) for e in loops])
     out = {"gauss": base}
     for name, (bound, kernel) in VARIANTS.items():
@@ -175,8 +180,8 @@ def clusters(name: str) -> Dict:
     mean whitened residual at the Gaussian optimum."""
     trial, odometry, chosen, keyframes = _accepted(name)
     ate = lambda v: ate_statistics(poses_of(v, keyframes, 2), trial.ground_truth)["mean_m"]  # noqa: E731
-    guess = batch_problem(list(odometry), 2, BackendSettings().prior_sigma)[1]
-    base = _solve(_graph(odometry, chosen, set(), None), guess)
+    guess, base = _gaussian(odometry, chosen)
+    whitened = [_whitened(base, e) for e in chosen]  # at the Gaussian optimum
     kernel = huber(DOF)
     soft_all, soft = _soften_from(odometry, chosen, base, guess, DOF, kernel)
     rows = []
@@ -184,13 +189,14 @@ def clusters(name: str) -> Dict:
         if not soft & set(members):
             continue
         kept = _soften_from(odometry, chosen, base, guess, DOF, kernel, keep=set(members))[0]
+        w = np.array([whitened[m] for m in members])
+        chi2 = np.sum(w ** 2, axis=1)
         rows.append({"older": [min(chosen[m].older for m in members), max(chosen[m].older for m in members)],
                      "newer": [min(chosen[m].newer for m in members), max(chosen[m].newer for m in members)],
                      "members": len(members), "softened": len(soft & set(members)),
-                     "max_chi2_gaussian": round(max(_chi2(base, chosen[m]) for m in members), 1),
-                     "mean_chi2_gaussian": round(float(np.mean([_chi2(base, chosen[m]) for m in members])), 1),
+                     "max_chi2_gaussian": round(float(chi2.max()), 1), "mean_chi2_gaussian": round(float(chi2.mean()), 1),
                      # near 0 when the members disagree among themselves, not pull one way together
-                     "mean_whitened_residual": [round(float(x), 2) for x in np.mean([_whitened(base, chosen[m]) for m in members], axis=0)],
+                     "mean_whitened_residual": [round(float(x), 2) for x in w.mean(axis=0)],
                      "ate_mean_m_left_gaussian": round(ate(kept), 3)})
     return {"set": name, "accepted": len(chosen), "gauss": round(ate(base), 3), "huber_dof": round(ate(soft_all), 3),
             "softened": len(soft), "runs": rows}
