@@ -6,7 +6,8 @@ closures in batch (GTSAM Levenberg-Marquardt, from the odometry guess), the outl
 `consensus_no_truth.py` draws them (Vertigo's noisy ones, `--perfect` for exact identities):
 
 * ``optimum``: every loop closure's chi2 (its stated covariance alone) at the outlier-free
-  optimum, against the 0.99 bound. If no outlier passes there, the true set is identifiable: one
+  optimum (the lower of LM from the odometry and LM from `gauss`'s incremental estimate), against
+  the 0.99 bound. If no outlier passes there, the true set is identifiable: one
   right map rejects every outlier, and what is missing is a way to reach it.
 * ``gnc``: GTSAM's GNC over everything (``gtsam.GncLMOptimizer``, TLS or Geman-McClure, odometry as
   known inliers): loop closures kept (weight over 0.5) and the objective ratio.
@@ -36,8 +37,11 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from gnc_batch import LOSSES, graph_of  # noqa: E402  (the whole file as one batch problem)
 
+from robust_backend.core.graph import BackendSettings  # noqa: E402
 from robust_backend.datasets.catalogue import load  # noqa: E402
-from robust_backend.evaluation.sources import with_outliers  # noqa: E402
+from robust_backend.evaluation.run import run_stream  # noqa: E402
+from robust_backend.evaluation.sources import dataset_input, with_outliers  # noqa: E402
+from robust_backend.robust.base import pose_key  # noqa: E402
 from robust_backend.robust.chi2 import chi2_quantile  # noqa: E402
 
 #: A loop closure passes where its chi2 is below this quantile of chi2(dof).
@@ -51,7 +55,8 @@ class Problem:
     def __init__(self, name: str, outliers: int, seed: int, perfect: bool):
         clean = load(name)
         self.clean_graph, guess, _, _ = graph_of(clean, 1e-4)
-        self.optimum = self._solve(self.clean_graph, guess)
+        self.optimum = min((self._solve(self.clean_graph, start) for start in (guess, self._gauss(clean))),
+                           key=self.clean_graph.error)
         self.optimum_error = float(self.clean_graph.error(self.optimum))
         noisy = with_outliers(clean, outliers, "random", 10, perfect, seed)
         graph, self.guess, known, loops = graph_of(noisy, 1e-4)
@@ -61,6 +66,16 @@ class Problem:
         self.loops = [graph.at(slot) for slot, _ in loops]
         self.false = np.array([is_false for _, is_false in loops])
         self.bound = chi2_quantile(PASS, 3 if clean.dim == 2 else 6)
+
+    @staticmethod
+    def _gauss(clean) -> gtsam.Values:
+        """`gauss`'s estimate of the outlier-free stream (incremental, with the Backend's final
+        passes): on MIT, batch LM from the odometry stops in a minimum 19x above it."""
+        run = run_stream(dataset_input(clean, 0, "random", 0, 10).stream, "gauss", BackendSettings(dim=clean.dim), {})
+        values = gtsam.Values()
+        for k, pose in run.poses.items():
+            values.insert(pose_key(k), pose)
+        return values
 
     @staticmethod
     def _solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Values:
