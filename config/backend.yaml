@@ -144,3 +144,5 @@
       noise_scale: 1.0
       # [ro] consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))
       soften: true
+      # [ro] consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it
+      search: true

@@ -1032,3 +1032,78 @@ def test_a_rejected_loop_closure_is_tested_alone_again_against_the_final_map(mon
     assert mode._singles_final(view) == [0]
     assert mode._state[0] is State.ACCEPTED and mode._state[1] is State.REJECTED
     assert mode.stats.final_singles == 1
+
+
+def _crowded_small_world():
+    """150 keyframes walking a 4 m x 4 m grid (0.1 m and 0.1 rad odometry noise per step, as stated),
+    261 true loop closures, and 1000 random false ones (Vertigo's noisy draw): a small world where
+    every pairwise cycle passes and the map stays loose, the kind of SE-Sync's grid3D_small + 1000."""
+    world = synthetic.grid_world(seed=1, num_poses=150, block=2, blocks=(2, 2), closure_probability=1.0,
+                                 max_closures_per_pose=2, sigma=0.1, information=(100.0, 100.0, 100.0))
+    return world, inject(world, 1000, "random", group_size=10, perfect=False, seed=1)
+
+
+def test_a_set_that_contradicts_itself_in_a_small_world_is_replaced_by_the_best_first_search(caplog):
+    """Decided one at a time, outliers go in (86 measured) and the accepted set's chi2 is far above
+    its redundancy; at the end the best-first search from the odometry finds a set that leaves less
+    unexplained, and the mode takes it: few false left, RMSE near the outlier-free one (0.186 m
+    against 0.168 measured; 0.356 m without the search)."""
+    clean, world = _crowded_small_world()
+    with caplog.at_level("INFO", logger="robust_backend.robust.consensus"):
+        backend, true, taken, false = _consensus_run(world, {})
+    stats = backend.mode.stats
+    assert (stats.searched, stats.search_taken) == (1, 1)
+    assert any("taken instead" in r.getMessage() for r in caplog.records)
+    assert true == 261 and taken >= 0.97 * true and false <= 15, (taken, false)
+    gauss = Backend(make_mode("gauss", 2, {}), BackendSettings(dim=2))
+    gauss.run(robot_stream(clean).edges)
+    truth = clean.ground_truth
+    assert position_rmse(backend.poses(), truth) <= 1.25 * position_rmse(gauss.poses(), truth)
+    without, _, _, false_without = _consensus_run(world, {"consensus.search": False})
+    assert without.mode.stats.searched == 0 and false_without > 3 * false
+
+
+def test_no_search_where_the_accepted_set_agrees_with_itself():
+    """synthetic_grid + 100 random (1500 keyframes, above the search's size) and a small world
+    outlier-free (its accepted set's chi2 within its redundancy): the search never runs."""
+    backend, *_ = _consensus_run(inject(synthetic.generate("synthetic_grid"), 100, "random", seed=1), {})
+    assert backend.mode.stats.searched == 0
+    clean, _ = _crowded_small_world()
+    backend, true, taken, false = _consensus_run(clean, {})
+    assert backend.mode.stats.searched == 0 and taken == true == 261
+
+
+def test_grid3d_small_with_a_thousand_random_outliers_comes_to_its_optimum():
+    """SE-Sync's grid3D_small + 1000 random (noisy, seeds 1 - 3; 8 per keyframe): consensus took
+    156 - 305 of them (x35 - x82 of the optimum's objective) before the search; with it none, and
+    the objective within 1 % of the outlier-free optimum's."""
+    from robust_backend.evaluation.run import run_stream
+    from robust_backend.evaluation.sources import dataset_input, with_outliers
+
+    world = _dataset_or_skip("grid3d_small")
+    clean = run_stream(dataset_input(world, 0, "random", 0, 10).stream, "gauss", BackendSettings(dim=3), {})
+    trial = dataset_input(with_outliers(world, 1000, "random", 10, False, 1), 1000, "random", 1, 10)
+    out = run_stream(trial.stream, "consensus", BackendSettings(dim=3), {})
+    false = set(trial.stream.false_loop_closure_ordinals)
+    taken = {k for k, a in out.accepted.items() if a}
+    assert not taken & false and len(taken) == 173
+    assert out.backend.mode.stats.search_taken == 1
+    for k, pose in out.poses.items():  # the optimum's map, not only its decisions
+        assert np.linalg.norm(pose.translation() - clean.poses[k].translation()) < 0.05
+
+
+def test_the_search_does_not_replace_a_set_its_own_map_holds_fewer_of():
+    """MIT Killian + 20 random (noisy, seed 2): 5 outliers in, the accepted set's chi2 6.2 times its
+    redundancy, so the search runs; it grows 7 loop closures, cheaper by the truncated cost (MIT's
+    odometry, stated 15x too precise, makes closing a loop dear) but holding 7 candidates within
+    the bound where the accepted set's map holds 25: the accepted set stays (taken, it was x5.8e7
+    of the optimum's objective, dead reckoning)."""
+    from robust_backend.evaluation.run import run_stream
+    from robust_backend.evaluation.sources import dataset_input, with_outliers
+
+    world = _dataset_or_skip("mit")
+    trial = dataset_input(with_outliers(world, 20, "random", 10, False, 2), 20, "random", 2, 10)
+    out = run_stream(trial.stream, "consensus", BackendSettings(dim=2), {})
+    stats = out.backend.mode.stats
+    assert (stats.searched, stats.search_taken) == (1, 0)
+    assert sum(out.accepted.values()) >= 20

@@ -46,6 +46,14 @@ them). Each update, for the loop closures whose keyframes are folded:
 11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
    at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
    set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
+12. **search**: when nothing is left to decide at the end and the accepted set contradicts itself
+   (the graph's chi2 over its redundancy above SEARCH_FACTOR at the stated noise) in a graph of
+   at most SEARCH_POSES keyframes, a best-first growth from the odometry (:mod:`.best_first`:
+   the nearest candidate in, solved again, out if still beyond) replaces the accepted set where
+   its map holds more candidates within the bound and leaves less unexplained over all of them
+   (``consensus.search``): where every cycle
+   passes and the map is loose (a small world crowded with outliers) the one-at-a-time tests
+   take outliers, and the right map rejects them all.
 
 The end steps that take what no group's support vouches for (6.'s large set, a pair of one group,
 10., a run of three in 11.) do so where the stream shows few outliers: ``LONE_ODDS`` accepted per
@@ -70,6 +78,7 @@ import gtsam
 import numpy as np
 
 from ..core.edges import tangent_dim
+from . import best_first
 from . import params as P
 from .base import Decision, GraphView, LoopClosure, RobustMode, Selection, State, between_factor, pose_key, selection_of
 from .chi2 import chi2_quantile
@@ -92,6 +101,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.scale_prior_dof": 5.0,
     "consensus.noise_scale": 1.0,
     "consensus.soften": True,
+    "consensus.search": True,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
 DESCRIPTIONS: Dict[str, str] = {
@@ -105,6 +115,7 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
     "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
     "consensus.soften": "consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))",
+    "consensus.search": "consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it",
 }
 _VALIDATORS = {
     "consensus.quantile": lambda k, v: P.number(k, v, low=0.5, high=1.0, high_open=True),
@@ -117,6 +128,7 @@ _VALIDATORS = {
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
     "consensus.noise_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True, high=1e6),
     "consensus.soften": P.boolean,
+    "consensus.search": P.boolean,
 }
 #: A group spans at most this many windows at each end (a longer revisit becomes several groups;
 #: the later ones agree with the estimate once the first is in).
@@ -186,6 +198,16 @@ NOISE_MEMBERS = 10
 #: quartile) while the true ones go in; where the covariances are too small nothing does.
 NOISE_WARNING = 10.0
 NOISE_TAKEN = 0.01
+#: _search: the accepted set's chi2 over its redundancy (stated noise) above which it contradicts
+#: itself (grid3D_small + 1000 random: 13 - 16; the sets whose accepted set is right, 0.02 - 1.02;
+#: MIT + 1000, 4 of 6 false, 3.5; MIT + 10 / 20 random seed 2, 1 / 5 false, 8339 / 6.2: searched,
+#: not taken), in a graph of at most SEARCH_POSES keyframes (a batch solve per
+#: candidate), with at least SEARCH_MIN_ACCEPTED accepted; the growth stops where the nearest
+#: candidate's chi2 is SEARCH_CAP bounds.
+SEARCH_FACTOR = 4.0
+SEARCH_POSES = 1000
+SEARCH_MIN_ACCEPTED = 10
+SEARCH_CAP = 20.0
 
 
 @dataclass
@@ -252,6 +274,9 @@ class Stats:
     runs: int = 0  # loop closures taken at the end as a sparse run of lone ones (_runs_final)
     pairs: int = 0  # loop closures taken at the end two by two, a closed group one short of support (_pairs_final)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
+    searched: int = 0  # best-first searches run at the end (_search)
+    search_taken: int = 0  # of which the set replaced the accepted one
+    by_search: int = 0  # loop closures those sets took that the mode had not
 
 
 class ConsensusMode(RobustMode):
@@ -309,6 +334,8 @@ class ConsensusMode(RobustMode):
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
         self._last_relative: Dict[Tuple[int, int], np.ndarray] = {}  # (source, target) -> its last marginal (_innovation)
+        self._searched = -1  # the number of registered loop closures _search last looked at
+        self._adopted = -1  # the same, where its set replaced the accepted one
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -333,13 +360,67 @@ class ConsensusMode(RobustMode):
         while it takes loop closures (each changes the estimate agree uses)."""
         self._sync(view)
         expired_before = len(self._rejected)
-        selection = self._step(view, final=True)
+        # a search's set decided every candidate there is: the end steps do not take them up again
+        selection = self._step(view, final=True) if self._adopted != len(self._links) else Selection()
+        if selection.empty():
+            selection = self._search(view)
         if selection.empty() and self.config["consensus.soften"]:
             selection = self._soften(view)
         # another round also when this one's expiry rejected loop closures still pending: the end
         # steps (9. - 16.) ran before it and have not seen them
         selection.more = bool(selection.add) or len(self._rejected) > expired_before
         return selection
+
+    def _search(self, view: GraphView) -> Selection:
+        """Nothing left to decide, and the accepted set contradicts itself (the graph's chi2 over its
+        redundancy above SEARCH_FACTOR at the stated noise: its loop closures and the odometry
+        cannot all be right) in a graph small enough for a batch solve per candidate: the
+        best-first growth of :mod:`.best_first` from the odometry; its set replaces the accepted
+        one where its map holds more candidates within the bound and leaves less unexplained
+        (truncated least squares over every candidate; the cost alone preferred 7 loop closures to
+        MIT + 20 random seed 2's 25, where MIT's odometry, stated 15x too precise, makes closing a
+        loop dear: x9.7 -> x5.8e7 of the optimum). Once per set of candidates; where its set is
+        taken, the end steps leave the candidates as it decided them (agree took 8 of the outliers
+        back on grid3D_small before its map had settled)."""
+        if (not self.config["consensus.search"] or self._searched == len(self._links)
+                or len(self._in_graph) < SEARCH_MIN_ACCEPTED
+                or len(view.odometry) > SEARCH_POSES or view.factors is None):
+            return Selection()
+        self._searched = len(self._links)
+        try:
+            factor = self._graph_chi2(view) / (self.dof * len(self._in_graph))
+        except (RuntimeError, KeyError):
+            return Selection()
+        if factor <= SEARCH_FACTOR:
+            return Selection()
+        candidates = {i: view.loop_closures[i].edge for i in self._links if i in view.loop_closures}
+        bound = self.single_bound
+        try:
+            search = best_first.Search(view.odometry, candidates, self.dim, bound, SEARCH_CAP * bound)
+            grown, estimate = search.run()
+            settled = search.settle(self._in_graph, view.estimate)
+            mine, theirs = search.cost(settled), search.cost(estimate)
+            held, holds = search.inliers(settled), search.inliers(estimate)
+        except RuntimeError as err:  # a batch solve GTSAM refuses: the accepted set stays
+            log.warning("consensus: the best-first search failed, the accepted set stays: %s", err)
+            return Selection()
+        self.stats.searched += 1
+        better = theirs < mine and holds > held
+        log.info("consensus: the accepted set's chi2 is %.1f times its redundancy; a best-first search took %d of %d "
+                 "loop closures, %d within the bound at its estimate against %d at the accepted set's (truncated "
+                 "cost %.1f against %.1f)%s", factor, len(grown), len(candidates), holds, held, theirs, mine,
+                 ": taken instead" if better else "")
+        if not better:
+            return Selection()
+        self.stats.search_taken += 1
+        self.stats.by_search += len(grown - self._in_graph)
+        self._adopted = len(self._links)
+        for index in sorted(self._in_graph - grown):
+            self._reject(index)
+        for index in sorted(grown):
+            self._accept(index)
+        self._last_relative.clear()
+        return self._selection()
 
     def _soften(self, view: GraphView) -> Selection:
         """Nothing left to decide: each accepted loop closure whose chi2 at the estimate exceeds its
