@@ -1045,9 +1045,10 @@ def _crowded_small_world():
 
 def test_a_set_that_contradicts_itself_in_a_small_world_is_replaced_by_the_best_first_search(caplog):
     """Decided one at a time, outliers go in (86 measured) and the accepted set's chi2 is far above
-    its redundancy; at the end the best-first search from the odometry finds a set that leaves less
-    unexplained, and the mode takes it: few false left, RMSE near the outlier-free one (0.186 m
-    against 0.168 measured; 0.356 m without the search)."""
+    its redundancy; at the end the best-first search from the odometry finds a set whose map holds
+    more candidates within the bound and leaves less unexplained, and the mode takes it: few false
+    left (10 measured), RMSE near the outlier-free one (0.186 m against 0.168; 0.356 m without the
+    search)."""
     clean, world = _crowded_small_world()
     with caplog.at_level("INFO", logger="robust_backend.robust.consensus"):
         backend, true, taken, false = _consensus_run(world, {})
@@ -1074,9 +1075,10 @@ def test_no_search_where_the_accepted_set_agrees_with_itself():
 
 
 def test_grid3d_small_with_a_thousand_random_outliers_comes_to_its_optimum():
-    """SE-Sync's grid3D_small + 1000 random (noisy, seeds 1 - 3; 8 per keyframe): consensus took
-    156 - 305 of them (x35 - x82 of the optimum's objective) before the search; with it none, and
-    the objective within 1 % of the outlier-free optimum's."""
+    """SE-Sync's grid3D_small + 1000 random (noisy, seed 1; 8 per keyframe): consensus took 255 of
+    them (x36.7 of the optimum's objective) before the search; with it none, all 173 true, and every
+    keyframe within 5 cm of gauss's outlier-free estimate (seeds 2 and 3 the same:
+    docs/consensus.md)."""
     from robust_backend.evaluation.run import run_stream
     from robust_backend.evaluation.sources import dataset_input, with_outliers
 
