@@ -1109,3 +1109,25 @@ def test_the_search_does_not_replace_a_set_its_own_map_holds_fewer_of():
     stats = out.backend.mode.stats
     assert (stats.searched, stats.search_taken) == (1, 0)
     assert sum(out.accepted.values()) >= 20
+
+
+def test_after_a_search_was_taken_every_later_flush_with_new_candidates_searches_again():
+    """A live node's idle flushes (here one every 200 edges) each end the stream for the mode: a
+    search taken at one of them runs again at each later one whatever the factor (the steps between
+    let a few outliers in, below it), so the last flush ends where one flush at the end does."""
+    clean, world = _crowded_small_world()
+    stream = robot_stream(world)
+    backend = Backend(make_mode("consensus", 2, {}), BackendSettings(dim=2))
+    for n, edge in enumerate(stream.edges):
+        backend.submit(edge)
+        while backend.step() is not None:
+            pass
+        if n % 200 == 199:
+            backend.flush()
+    backend.flush()
+    stats = backend.mode.stats
+    assert stats.search_taken >= 3 and stats.searched == stats.search_taken
+    order = sorted(backend.loop_closures)
+    false = {order[k] for k in stream.false_loop_closure_ordinals}
+    accepted = {i for i in order if backend.decisions[i].state is State.ACCEPTED}
+    assert len(accepted - false) >= 0.97 * 261 and len(accepted & false) <= 15

@@ -334,8 +334,8 @@ class ConsensusMode(RobustMode):
         self._unknown_steps: List[int] = []  # ordinals reached by an unknown odometry step (a gap's bridge)
         self._gap_groups: Dict[int, Group] = {}  # such an ordinal -> the group of the loop closures across it
         self._last_relative: Dict[Tuple[int, int], np.ndarray] = {}  # (source, target) -> its last marginal (_innovation)
-        self._searched = -1  # the number of registered loop closures _search last looked at
-        self._adopted = -1  # the same, where its set replaced the accepted one
+        self._searched: Tuple[int, int] = (-1, -1)  # what _search last looked at (_searchable)
+        self._adopted: Tuple[int, int] = (-1, -1)  # the same, where its set replaced the accepted one
 
     # ------------------------------------------------------------------ interface
     def factors(self, lc: LoopClosure, noise: gtsam.noiseModel.Base) -> tuple[List[gtsam.NonlinearFactor], gtsam.Values]:
@@ -361,7 +361,7 @@ class ConsensusMode(RobustMode):
         self._sync(view)
         expired_before = len(self._rejected)
         # a search's set decided every candidate there is: the end steps do not take them up again
-        selection = self._step(view, final=True) if self._adopted != len(self._links) else Selection()
+        selection = self._step(view, final=True) if self._adopted != self._searchable(view) else Selection()
         if selection.empty():
             selection = self._search(view)
         if selection.empty() and self.config["consensus.soften"]:
@@ -379,19 +379,21 @@ class ConsensusMode(RobustMode):
         one where its map holds more candidates within the bound and leaves less unexplained
         (truncated least squares over every candidate; the cost alone preferred 7 loop closures to
         MIT + 20 random seed 2's 25, where MIT's odometry, stated 15x too precise, makes closing a
-        loop dear: x9.7 -> x5.8e7 of the optimum). Once per set of candidates; where its set is
+        loop dear: x9.7 -> x5.8e7 of the optimum). Once per set of candidates and odometry; where its set is
         taken, the end steps leave the candidates as it decided them (agree took 8 of the outliers
-        back on grid3D_small before its map had settled)."""
-        if (not self.config["consensus.search"] or self._searched == len(self._links)
+        back on grid3D_small before its map had settled), and every later finish with new
+        candidates searches again whatever the factor (a live node's idle flushes: the steps between
+        them let a few outliers in, below the factor, grid3D_small x1.36 with a flush every 50 edges)."""
+        if (not self.config["consensus.search"] or self._searched == self._searchable(view)
                 or len(self._in_graph) < SEARCH_MIN_ACCEPTED
                 or len(view.odometry) > SEARCH_POSES or view.factors is None):
             return Selection()
-        self._searched = len(self._links)
+        self._searched = self._searchable(view)
         try:
             factor = self._graph_chi2(view) / (self.dof * len(self._in_graph))
         except (RuntimeError, KeyError):
             return Selection()
-        if factor <= SEARCH_FACTOR:
+        if factor <= SEARCH_FACTOR and not self.stats.search_taken:
             return Selection()
         candidates = {i: view.loop_closures[i].edge for i in self._links if i in view.loop_closures}
         bound = self.single_bound
@@ -414,13 +416,18 @@ class ConsensusMode(RobustMode):
             return Selection()
         self.stats.search_taken += 1
         self.stats.by_search += len(grown - self._in_graph)
-        self._adopted = len(self._links)
+        self._adopted = self._searchable(view)
         for index in sorted(self._in_graph - grown):
             self._reject(index)
         for index in sorted(grown):
             self._accept(index)
         self._last_relative.clear()
         return self._selection()
+
+    def _searchable(self, view: GraphView) -> Tuple[int, int]:
+        """What a search looks at: the loop closures registered and the odometry steps (a live
+        node's idle flush can come between a keyframe's loop closures and the odometry after)."""
+        return len(self._links), len(view.odometry)
 
     def _soften(self, view: GraphView) -> Selection:
         """Nothing left to decide: each accepted loop closure whose chi2 at the estimate exceeds its
