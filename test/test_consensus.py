@@ -180,6 +180,18 @@ def _dataset_or_skip(name: str):
         pytest.skip(f"needs {exc}")
 
 
+def _noisy_run(name: str, outliers: int, seed: int, dim: int):
+    """consensus on a benchmark set with Vertigo's noisy random outliers, as
+    benchmarks/consensus_no_truth.py draws them: the run, the false ordinals and those taken."""
+    from robust_backend.evaluation.run import run_stream
+    from robust_backend.evaluation.sources import dataset_input, with_outliers
+
+    world = _dataset_or_skip(name)
+    trial = dataset_input(with_outliers(world, outliers, "random", 10, False, seed), outliers, "random", seed, 10)
+    out = run_stream(trial.stream, "consensus", BackendSettings(dim=dim), {})
+    return out, set(trial.stream.false_loop_closure_ordinals), {k for k, a in out.accepted.items() if a}
+
+
 def test_short_loops_everywhere_do_not_wait_for_ever():
     """Sphere400: every loop closure spans 20 keyframes (a "short loop", which waits for the graph's
     noise); outlier-free, consensus must still take all 380 (a wait without bound took 43)."""
@@ -198,14 +210,7 @@ def test_a_run_travelled_back_at_another_keyframe_rate_is_one_run():
     the drift allowed the newer ends' gap beside ``consensus.window`` the four are one run and go in
     (the stream's odds, 16 accepted to 8 rejected, are short of the lone odds): all 20 true, none
     false (before: 16 true, x4e7 of the optimum's objective)."""
-    from robust_backend.evaluation.run import run_stream
-    from robust_backend.evaluation.sources import dataset_input, with_outliers
-
-    world = _dataset_or_skip("mit")
-    trial = dataset_input(with_outliers(world, 4, "random", 10, False, 2), 4, "random", 2, 10)
-    out = run_stream(trial.stream, "consensus", BackendSettings(dim=2), {})
-    false = set(trial.stream.false_loop_closure_ordinals)
-    taken = {k for k, a in out.accepted.items() if a}
+    out, false, taken = _noisy_run("mit", 4, 2, 2)
     assert len(false) == 4 and not taken & false
     assert len(taken) == 20, sorted(set(out.accepted) - taken - false)
     assert out.backend.mode.stats.runs == 4
@@ -221,10 +226,21 @@ def _overconfident_grid(outliers: int):
     return inject(world, outliers, "random", seed=1) if outliers else world
 
 
-def _consensus_run(world, params):
+def _consensus_run(world, params, flush_every: int = 0):
+    """consensus over the world's robot stream; with ``flush_every`` a flush after every that many
+    edges too (a live node's idle flushes). The backend and the counts: true, true taken, false taken."""
     stream = robot_stream(world)
     backend = Backend(make_mode("consensus", 2, params), BackendSettings(dim=2))
-    backend.run(stream.edges)
+    if flush_every:
+        for n, edge in enumerate(stream.edges):
+            backend.submit(edge)
+            while backend.step() is not None:
+                pass
+            if n % flush_every == flush_every - 1:
+                backend.flush()
+        backend.flush()
+    else:
+        backend.run(stream.edges)
     order = sorted(backend.loop_closures)
     false = {order[k] for k in stream.false_loop_closure_ordinals}
     accepted = {i for i in order if backend.decisions[i].state is State.ACCEPTED}
@@ -1080,14 +1096,11 @@ def test_grid3d_small_with_a_thousand_random_outliers_comes_to_its_optimum():
     keyframe within 5 cm of gauss's outlier-free estimate (seeds 2 and 3 the same:
     docs/consensus.md)."""
     from robust_backend.evaluation.run import run_stream
-    from robust_backend.evaluation.sources import dataset_input, with_outliers
+    from robust_backend.evaluation.sources import dataset_input
 
-    world = _dataset_or_skip("grid3d_small")
-    clean = run_stream(dataset_input(world, 0, "random", 0, 10).stream, "gauss", BackendSettings(dim=3), {})
-    trial = dataset_input(with_outliers(world, 1000, "random", 10, False, 1), 1000, "random", 1, 10)
-    out = run_stream(trial.stream, "consensus", BackendSettings(dim=3), {})
-    false = set(trial.stream.false_loop_closure_ordinals)
-    taken = {k for k, a in out.accepted.items() if a}
+    out, false, taken = _noisy_run("grid3d_small", 1000, 1, 3)
+    clean = run_stream(dataset_input(_dataset_or_skip("grid3d_small"), 0, "random", 0, 10).stream, "gauss",
+                       BackendSettings(dim=3), {})
     assert not taken & false and len(taken) == 173
     assert out.backend.mode.stats.search_taken == 1
     for k, pose in out.poses.items():  # the optimum's map, not only its decisions
@@ -1100,34 +1113,18 @@ def test_the_search_does_not_replace_a_set_its_own_map_holds_fewer_of():
     odometry, stated 15x too precise, makes closing a loop dear) but holding 7 candidates within
     the bound where the accepted set's map holds 25: the accepted set stays (taken, it was x5.8e7
     of the optimum's objective, dead reckoning)."""
-    from robust_backend.evaluation.run import run_stream
-    from robust_backend.evaluation.sources import dataset_input, with_outliers
-
-    world = _dataset_or_skip("mit")
-    trial = dataset_input(with_outliers(world, 20, "random", 10, False, 2), 20, "random", 2, 10)
-    out = run_stream(trial.stream, "consensus", BackendSettings(dim=2), {})
+    out, _, taken = _noisy_run("mit", 20, 2, 2)
     stats = out.backend.mode.stats
     assert (stats.searched, stats.search_taken) == (1, 0)
-    assert sum(out.accepted.values()) >= 20
+    assert len(taken) >= 20
 
 
 def test_after_a_search_was_taken_every_later_flush_with_new_candidates_searches_again():
     """A live node's idle flushes (here one every 200 edges) each end the stream for the mode: a
     search taken at one of them runs again at each later one whatever the factor (the steps between
     let a few outliers in, below it), so the last flush ends where one flush at the end does."""
-    clean, world = _crowded_small_world()
-    stream = robot_stream(world)
-    backend = Backend(make_mode("consensus", 2, {}), BackendSettings(dim=2))
-    for n, edge in enumerate(stream.edges):
-        backend.submit(edge)
-        while backend.step() is not None:
-            pass
-        if n % 200 == 199:
-            backend.flush()
-    backend.flush()
+    _, world = _crowded_small_world()
+    backend, true, taken, false = _consensus_run(world, {}, flush_every=200)
     stats = backend.mode.stats
     assert stats.search_taken >= 3 and stats.searched == stats.search_taken
-    order = sorted(backend.loop_closures)
-    false = {order[k] for k in stream.false_loop_closure_ordinals}
-    accepted = {i for i in order if backend.decisions[i].state is State.ACCEPTED}
-    assert len(accepted - false) >= 0.97 * 261 and len(accepted & false) <= 15
+    assert true == 261 and taken >= 0.97 * true and false <= 15, (taken, false)
