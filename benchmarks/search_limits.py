@@ -15,17 +15,20 @@ closures in batch (GTSAM Levenberg-Marquardt, from the odometry guess), the outl
   stated covariance alone) is smallest, solve again, repeat; where the first outlier comes in, and
   the objective ratio once every true one is in. ``--post-check``: one whose own chi2 after that
   solve is above the bound is taken out again and skipped.
+* ``search``: the mode's own end step (consensus design step 17): that growth, a prune by the
+  truncated least-squares cost, the growth again.
 
 The objective ratio is the outlier-free graph's error at the estimate over its optimum, as
 `consensus_no_truth.py` scores.
 
-    python benchmarks/search_limits.py optimum|gnc|greedy [--sets mit grid3d_small] [--outliers 1000]
+    python benchmarks/search_limits.py optimum|gnc|greedy|search [--sets mit grid3d_small] [--outliers 1000]
                                        [--seed 1] [--loss tls] [--post-check] [--perfect]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -35,37 +38,41 @@ import gtsam
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from gnc_batch import LOSSES, graph_of  # noqa: E402  (the whole file as one batch problem)
+from gnc_batch import LOSSES, graph_of  # noqa: E402  (the outlier-free file as one batch problem)
 
+from robust_backend.core.edges import EdgeKind  # noqa: E402
 from robust_backend.core.graph import BackendSettings  # noqa: E402
 from robust_backend.datasets.catalogue import load  # noqa: E402
 from robust_backend.evaluation.run import run_stream  # noqa: E402
 from robust_backend.evaluation.sources import dataset_input, with_outliers  # noqa: E402
+from robust_backend.robust import best_first  # noqa: E402
 from robust_backend.robust.base import pose_key  # noqa: E402
 from robust_backend.robust.chi2 import chi2_quantile  # noqa: E402
+from robust_backend.robust.consensus import SEARCH_CAP  # noqa: E402
 
 #: A loop closure passes where its chi2 is below this quantile of chi2(dof).
 PASS = 0.99
 
 
 class Problem:
-    """One set with its outliers, as batch factors: the odometry graph, each loop closure's factor
-    and whether it is false, the odometry guess and the outlier-free graph with its optimum."""
+    """One set with its outliers as the mode's search sees it (:class:`best_first.Search`: the
+    odometry graph, each loop closure's factor, the odometry guess), whether each is false, and the
+    outlier-free graph with its optimum."""
 
     def __init__(self, name: str, outliers: int, seed: int, perfect: bool):
         clean = load(name)
         self.clean_graph, guess, _, _ = graph_of(clean, 1e-4)
-        self.optimum = min((self._solve(self.clean_graph, start) for start in (guess, self._gauss(clean))),
+        self.optimum = min((best_first.solve(self.clean_graph, start) for start in (guess, self._gauss(clean))),
                            key=self.clean_graph.error)
         self.optimum_error = float(self.clean_graph.error(self.optimum))
         noisy = with_outliers(clean, outliers, "random", 10, perfect, seed)
-        graph, self.guess, known, loops = graph_of(noisy, 1e-4)
-        self.odometry = gtsam.NonlinearFactorGraph()
-        for slot in known:
-            self.odometry.add(graph.at(slot))
-        self.loops = [graph.at(slot) for slot, _ in loops]
-        self.false = np.array([is_false for _, is_false in loops])
         self.bound = chi2_quantile(PASS, 3 if clean.dim == 2 else 6)
+        odometry = [e for e in noisy.edges if e.kind is EdgeKind.ODOMETRY]
+        loops = {n: e for n, e in enumerate(noisy.edges) if e.kind is EdgeKind.LOOP_CLOSURE}
+        self.search = best_first.Search(odometry, loops, clean.dim, self.bound, math.inf)
+        self.odometry, self.loops, self.guess = self.search.odometry, self.search.factors, self.search.guess
+        false = set(noisy.false_loop_closures)
+        self.false = np.array([n in false for n in self.search.indices])
 
     @staticmethod
     def _gauss(clean) -> gtsam.Values:
@@ -77,13 +84,9 @@ class Problem:
             values.insert(pose_key(k), pose)
         return values
 
-    @staticmethod
-    def _solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Values:
-        return gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
-
     def chi2(self, estimate: gtsam.Values) -> np.ndarray:
         """Each loop closure's chi2 at ``estimate`` with its stated covariance alone."""
-        return np.array([2.0 * f.error(estimate) for f in self.loops])
+        return self.search.chi2(estimate)
 
     def ratio(self, estimate: gtsam.Values) -> float:
         return float(self.clean_graph.error(estimate)) / self.optimum_error
@@ -126,7 +129,7 @@ def greedy(p: Problem, post_check: bool = False, **_: Any) -> Dict[str, Any]:
         best = int(np.argmin(chi2))
         trial = gtsam.NonlinearFactorGraph(graph)
         trial.add(p.loops[best])
-        solved = p._solve(trial, estimate)
+        solved = best_first.solve(trial, estimate)
         if post_check and 2.0 * p.loops[best].error(solved) > p.bound:
             skipped[best] = True
             continue
@@ -144,7 +147,17 @@ def greedy(p: Problem, post_check: bool = False, **_: Any) -> Dict[str, Any]:
                            "objective_ratio": p.ratio(estimate)}}
 
 
-LOOKS = {"optimum": at_optimum, "gnc": gnc, "greedy": greedy}
+def search(p: Problem, **_: Any) -> Dict[str, Any]:
+    """The mode's own search (consensus design step 17, :class:`best_first.Search` at its cap):
+    grown, pruned, grown again."""
+    p.search.cap = SEARCH_CAP * p.bound
+    chosen, estimate = p.search.run()
+    taken = np.array([n in chosen for n in p.search.indices])
+    return {**p.counts(taken), "objective_ratio": p.ratio(estimate), "inliers": p.search.inliers(estimate),
+            "truncated_cost": p.search.cost(estimate)}
+
+
+LOOKS = {"optimum": at_optimum, "gnc": gnc, "greedy": greedy, "search": search}
 
 
 def main(argv: List[str] | None = None) -> int:

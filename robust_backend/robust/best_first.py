@@ -34,7 +34,8 @@ def _chi2(factors: Sequence[gtsam.NonlinearFactor], estimate: gtsam.Values) -> n
     return np.array([2.0 * f.error(estimate) for f in factors])
 
 
-def _solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Values:
+def solve(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> gtsam.Values:
+    """GTSAM's Levenberg-Marquardt from ``start`` (every batch solve of the search)."""
     return gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
 
 
@@ -63,7 +64,7 @@ class Search:
                         if guess.exists(pose_key(e.source)) and guess.exists(pose_key(e.target))]
         self.factors = [_factor(candidates[i]) for i in self.indices]
         self.bound, self.cap = bound, cap
-        self.guess = _solve(self.odometry, guess)
+        self.guess = solve(self.odometry, guess)
 
     def run(self) -> Tuple[Set[int], gtsam.Values]:
         """Grow from the odometry, prune, grow again: the set (candidate indices) and its estimate.
@@ -78,16 +79,20 @@ class Search:
         """The odometry and these candidates solved from ``start`` (a set compared at its own
         optimum, as the grown one is)."""
         chosen = set(indices)
-        return _solve(self._graph(np.array([i in chosen for i in self.indices])), start)
+        return solve(self._graph(np.array([i in chosen for i in self.indices])), start)
+
+    def chi2(self, estimate: gtsam.Values) -> np.ndarray:
+        """Each candidate's chi2 at ``estimate``, its stated covariance alone (``indices`` order)."""
+        return _chi2(self.factors, estimate)
 
     def inliers(self, estimate: gtsam.Values) -> int:
         """How many candidates are within the bound at ``estimate``."""
-        return int((_chi2(self.factors, estimate) <= self.bound).sum())
+        return int((self.chi2(estimate) <= self.bound).sum())
 
     def cost(self, estimate: gtsam.Values) -> float:
         """The odometry's chi2 plus each candidate's chi2 truncated at the bound (stated
         covariances): what a set of loop closures leaves unexplained, each outlier at the bound."""
-        return float(2.0 * self.odometry.error(estimate) + np.minimum(_chi2(self.factors, estimate), self.bound).sum())
+        return float(2.0 * self.odometry.error(estimate) + np.minimum(self.chi2(estimate), self.bound).sum())
 
     def _graph(self, taken: np.ndarray) -> gtsam.NonlinearFactorGraph:
         graph = gtsam.NonlinearFactorGraph(self.odometry)
@@ -103,14 +108,14 @@ class Search:
         taken = taken.copy()
         graph, untried = self._graph(taken), ~taken
         while untried.any():
-            chi2 = np.where(untried, _chi2(self.factors, estimate), np.inf)
+            chi2 = np.where(untried, self.chi2(estimate), np.inf)
             best = int(np.argmin(chi2))
             if chi2[best] > self.cap:
                 break
             untried[best] = False
             trial = gtsam.NonlinearFactorGraph(graph)
             trial.add(self.factors[best])
-            solved = _solve(trial, estimate)
+            solved = solve(trial, estimate)
             if 2.0 * self.factors[best].error(solved) <= self.bound:
                 graph, estimate, taken[best] = trial, solved, True
         return taken, estimate
@@ -119,11 +124,11 @@ class Search:
         """Each taken one, the farthest from the estimate first, leaves where the cost falls
         without it (an outlier the early map let in bends the map away from true ones)."""
         cost = self.cost(estimate)
-        chi2 = _chi2(self.factors, estimate)
+        chi2 = self.chi2(estimate)
         for k in sorted(np.flatnonzero(taken), key=lambda k: -chi2[k]):
             without = taken.copy()
             without[k] = False
-            solved = _solve(self._graph(without), estimate)
+            solved = solve(self._graph(without), estimate)
             if (c := self.cost(solved)) < cost:
                 taken, estimate, cost = without, solved, c
         return taken, estimate
