@@ -342,3 +342,26 @@ def test_a_modes_warning_reaches_the_node_log(tmp_path):
     assert rc == 0 and "Traceback" not in log, log[-3000:]
     lines = [ln for ln in log.splitlines() if "consensus.noise_scale" in ln]
     assert len(lines) == 1 and "[WARN]" in lines[0] and "[backend_node]" in lines[0], lines
+
+
+def test_a_3d_stream_runs_a_3d_node_and_matches_offline(tmp_path):
+    """The helix world (3D, climbing 3 m) + 30 random outliers, through H.run_live with no ``dim``
+    given: the node runs at the stream's dim 3 (until session 37 at the node's default 2, which
+    reads x, y and yaw alone: grid3D_small's live runs were a flattened graph, 374 outliers
+    taken against offline's 1), and its path and decisions are the offline run's."""
+    from robust_backend.datasets.outliers import inject
+
+    world = inject(synthetic.helix_world(), 30, "random", seed=1)
+    stream = robot_stream(world)
+    offline = run_stream(stream, "consensus", BackendSettings(dim=3), {}, ground_truth=world.ground_truth)
+    rec, log, rc, _, order, _ = run_live(stream, "consensus", tmp_path, timeout=120.0)
+    assert rc == 0 and "Traceback" not in log, log[-3000:]
+    assert rec.diagnostics["dim"] == "3"
+    live_poses = H.final_poses(rec, order, 3)
+    heights = [float(p.translation()[2]) for p in live_poses.values()]
+    assert max(heights) - min(heights) > 2.5, "the path is flat: a 2D graph"
+    worst = max(float(np.linalg.norm(live_poses[k].translation() - p.translation())) for k, p in offline.poses.items())
+    assert worst < 1e-6, f"live and offline estimates differ by {worst} m"
+    offline_accepted = {i: d.state is State.ACCEPTED for i, d in offline.backend.decisions.items()}
+    assert H.final_decisions(rec, H.decision_keys(stream), 3) == offline_accepted
+    assert offline.result.false_accepted == 0

@@ -21,7 +21,7 @@ if H.executable("backend_node") is None:
 from msg_adapters.edges import msg_to_pose, msg_to_stamp, stamp_to_ns  # noqa: E402
 from msg_adapters.odom import stamp_name  # noqa: E402
 from msg_adapters.types import rclpy_types  # noqa: E402
-from robust_backend.datasets import robot_sim  # noqa: E402
+from robust_backend.datasets import robot_sim, synthetic  # noqa: E402
 from robust_backend.tools import robot_run as R  # noqa: E402
 from robust_backend.tools.simulate_robot import loop_message, make_world, odom_message  # noqa: E402
 
@@ -123,39 +123,10 @@ def test_default_keyframes_correct_the_stamped_loop_closures(tmp_path):
     assert s["map_to_odom_error"] < 1e-6
 
 
-def _helix(n: int = 60, seed: int = 3):
-    """A small 3D world: two turns of a climbing helix (1 m steps), noisy odometry, and a loop
-    closure from each pose of the second turn to the pose below it."""
-    import gtsam
-
-    from robust_backend.core.edges import Edge, EdgeKind
-    from robust_backend.datasets.base import Dataset
-
-    rng = np.random.default_rng(seed)
-    per_turn = n // 2
-    radius = per_turn / (2 * math.pi)
-    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * math.pi * i / per_turn),
-                         np.array([radius * math.sin(2 * math.pi * i / per_turn),
-                                   radius * (1 - math.cos(2 * math.pi * i / per_turn)), 0.05 * i]))
-             for i in range(n)]
-    sigma = np.array([0.01, 0.01, 0.01, 0.03, 0.03, 0.03])  # GTSAM order: rot, trans
-    info = np.diag(1.0 / sigma ** 2)
-    edges, initial = [], {0: truth[0]}
-    for i in range(n - 1):
-        z = truth[i].between(truth[i + 1]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
-        edges.append(Edge(i, i + 1, z, info, EdgeKind.ODOMETRY))
-        initial[i + 1] = initial[i].compose(z)
-    for j in range(per_turn, n, 3):
-        i = j - per_turn
-        z = truth[i].between(truth[j]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
-        edges.append(Edge(i, j, z, info, EdgeKind.LOOP_CLOSURE))
-    return Dataset("helix", 3, edges, initial, dict(enumerate(truth)), True)
-
-
 def test_3d_odom_input(tmp_path):
     """dim 3: keyframes from Pose3 odometry (distance / angle), loop closures by stamp corrected,
     the path as accurate as the world fed as keyframe edges, map_to_odom * odom == pose."""
-    sim = robot_sim.RobotSim(_helix(), rate=10.0)
+    sim = robot_sim.RobotSim(synthetic.helix_world(), rate=10.0)
     run = R.run(sim, "gauss", tmp_path, params={"dim": 3})
     assert run.finished and run.returncode == 0, run.log[-3000:]
     assert "ERROR" not in run.log and "[WARN]" not in run.log, run.log[-3000:]

@@ -1,4 +1,4 @@
-"""Synthetic 2D pose graphs the project owns, so that a fresh machine has data with ground truth.
+"""Synthetic pose graphs the project owns, so that a fresh machine has data with ground truth.
 
 Two worlds, both seeded and deterministic (``numpy.random.default_rng(seed)``):
 
@@ -12,6 +12,8 @@ Two worlds, both seeded and deterministic (``numpy.random.default_rng(seed)``):
   within about a metre of an earlier pose; loop-closure measurements are the true relative pose
   plus the same noise as odometry. It is the embedded default of ``make demo``, so it is kept
   small enough for an incremental iSAM2 solve of a few seconds.
+
+:func:`helix_world` is a small 3D one (two turns of a climbing helix) for the 3D paths.
 
 Ground truth is in the graph's own frame (pose 0 = identity); ``initial`` is chained noisy
 odometry. Edge stamps are left at 0.0 (the stream assigns times). Edge information is in GTSAM
@@ -232,6 +234,33 @@ def honest_grid_world(seed: int = 0, scatter: str = "none", share: float = 0.2) 
                 e = replace(e, measurement=e.measurement.compose(gtsam.Pose2(3 * GRID_SIGMA, 0.0, 0.0)))
         edges.append(e)
     return replace(world, edges=edges)
+
+def helix_world(num_poses: int = 60, seed: int = 3) -> Dataset:
+    """A small 3D world: two turns of a climbing helix (1 m steps, 5 cm up each), noisy odometry,
+    and a loop closure from every third pose of the second turn to the pose below it (the same
+    noise). For what a 3D graph needs that a flat one does not (the odom input's keyframes, a
+    node that must run at ``dim`` 3)."""
+    rng = np.random.default_rng(seed)
+    per_turn = num_poses // 2
+    radius = per_turn / (2 * math.pi)
+    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * math.pi * i / per_turn),
+                         np.array([radius * math.sin(2 * math.pi * i / per_turn),
+                                   radius * (1 - math.cos(2 * math.pi * i / per_turn)), 0.05 * i]))
+             for i in range(num_poses)]
+    sigma = np.array([0.01, 0.01, 0.01, 0.03, 0.03, 0.03])  # GTSAM order: rot, trans
+    info = np.diag(1.0 / sigma ** 2)
+
+    def measured(i: int, j: int) -> gtsam.Pose3:
+        return truth[i].between(truth[j]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
+
+    edges = [Edge(i, i + 1, measured(i, i + 1), info, EdgeKind.ODOMETRY) for i in range(num_poses - 1)]
+    initial: Dict[int, Pose] = {0: truth[0]}
+    for e in edges:
+        initial[e.target] = initial[e.source].compose(e.measurement)
+    edges += [Edge(j - per_turn, j, measured(j - per_turn, j), info, EdgeKind.LOOP_CLOSURE)
+              for j in range(per_turn, num_poses, 3)]
+    return Dataset("helix", 3, edges, initial, dict(enumerate(truth)), True)
+
 
 _GENERATORS: Dict[str, Callable[[int], Dataset]] = {
     "synthetic_ring": lambda seed: ring_world(seed=seed),

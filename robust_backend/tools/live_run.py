@@ -412,7 +412,8 @@ def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple
              depth: Optional[int] = None) -> LiveRun:
     """Start backend_node in ``mode``, feed it (``bag`` with play_bag, else ``messages`` or ``stream``
     published from here, keep-last ``depth``, default all of them), wait until it has folded every
-    edge of ``stream``, stop it (SIGINT)."""
+    edge of ``stream``, stop it (SIGINT). The node's ``dim`` is the stream's unless ``params`` sets
+    it (a 2D node reads x, y and yaw alone: grid3D_small's live runs were a flattened graph)."""
     from ..core.edges import EdgeKind
 
     workdir = Path(workdir)
@@ -422,7 +423,8 @@ def run_live(stream, mode: str, workdir: Path, messages: Optional[Sequence[Tuple
         messages = messages if messages is not None else stream_messages(stream)
     order = keyframe_order(stream)
     n_lc = n_lc if n_lc is not None else sum(1 for e in stream.edges if e.kind is EdgeKind.LOOP_CLOSURE)
-    node = NodeProcess(domain, {"mode": mode, **FAST, **(params or {})}, workdir / f"node_{mode}.log")
+    dim = stream.edges[0].dim if stream.edges else 2
+    node = NodeProcess(domain, {"mode": mode, "dim": dim, **FAST, **(params or {})}, workdir / f"node_{mode}.log")
     ros = None
     extra, player, finished, elapsed, start = None, None, False, 0.0, 0.0
     rec = Recording()
