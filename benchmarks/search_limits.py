@@ -1,4 +1,4 @@
-"""Is a set + outliers undecidable, or only hard to search? Three batch looks at the whole file (JSON).
+"""Is a set + outliers undecidable, or only hard to search? Batch looks at the whole file (JSON).
 
 Issue 22 item 4's MIT + 1000 and grid3D_small + 1000 random (the sets without ground truth where
 consensus stays far from the optimum). Each look solves the odometry (known inliers) and loop
@@ -17,11 +17,16 @@ closures in batch (GTSAM Levenberg-Marquardt, from the odometry guess), the outl
   solve is above the bound is taken out again and skipped.
 * ``search``: the mode's own end step (consensus design step 17): that growth, a prune by the
   truncated least-squares cost, the growth again.
+* ``consistent``: at the outlier-free optimum, each outlier's joining rise (the objective of the
+  odometry and the true loop closures when it joins them, solved: the exact innovation test)
+  against the bound. An outlier within passes every test a true one passes against the right map
+  itself; the true set with those added: truncated cost, inliers, objective ratio (MIT + 1000:
+  7 within, x1.59, session 37).
 
 The objective ratio is the outlier-free graph's error at the estimate over its optimum, as
 `consensus_no_truth.py` scores.
 
-    python benchmarks/search_limits.py optimum|gnc|greedy|search [--sets mit grid3d_small] [--outliers 1000]
+    python benchmarks/search_limits.py optimum|gnc|greedy|search|consistent [--sets mit grid3d_small] [--outliers 1000]
                                        [--seed 1] [--loss tls] [--post-check] [--perfect]
 """
 from __future__ import annotations
@@ -157,7 +162,37 @@ def search(p: Problem, **_: Any) -> Dict[str, Any]:
             "truncated_cost": p.search.cost(estimate)}
 
 
-LOOKS = {"optimum": at_optimum, "gnc": gnc, "greedy": greedy, "search": search}
+def _objective(p: Problem, taken: np.ndarray, start: gtsam.Values) -> Tuple[gtsam.Values, float]:
+    """The odometry and the ``taken`` loop closures solved from ``start``: the estimate and its
+    chi2 (the odometry's and the taken ones', Gaussian)."""
+    estimate = p.search.settle({p.search.indices[k] for k in np.flatnonzero(taken)}, start)
+    return estimate, float(2.0 * p.odometry.error(estimate) + p.chi2(estimate)[taken].sum())
+
+
+def consistent(p: Problem, **_: Any) -> Dict[str, Any]:
+    """Which outliers the right map cannot reject: at the outlier-free optimum, each outlier's
+    joining rise (how much the objective of the odometry and every true loop closure rises when it
+    joins them, solved: the innovation test, exact) against the bound. Those within pass every
+    test on the stated covariances a true one passes; the true set with them added: truncated
+    cost, inliers, and the outlier-free graph's objective ratio at that estimate."""
+    true = ~p.false
+    estimate, objective = _objective(p, true, p.optimum)
+    rise = np.full(len(p.loops), math.inf)
+    for k in np.flatnonzero(p.false):
+        joined = true.copy()
+        joined[k] = True
+        rise[k] = _objective(p, joined, estimate)[1] - objective
+    within = p.false & (rise <= p.bound)
+    with_them = _objective(p, true | within, estimate)[0]
+    return {"bound": p.bound, "false_within": int(within.sum()),
+            "false_rises_within": sorted(round(float(r), 2) for r in rise[within]),
+            "false_rise_median": float(np.median(rise[p.false])),
+            "true_set": {"truncated_cost": p.search.cost(estimate), "inliers": p.search.inliers(estimate)},
+            "with_them": {"truncated_cost": p.search.cost(with_them), "inliers": p.search.inliers(with_them),
+                          "objective_ratio": p.ratio(with_them)}}
+
+
+LOOKS = {"optimum": at_optimum, "gnc": gnc, "greedy": greedy, "search": search, "consistent": consistent}
 
 
 def main(argv: List[str] | None = None) -> int:

@@ -71,7 +71,7 @@ class Search:
         One prune is enough where the growth let a few outliers in early (grid3D_small + 1000
         seed 3: 142 true and 3 false, 31 true skipped; pruned 137 and 0; grown again 173 and 0)."""
         taken, estimate = self._grow(np.zeros(len(self.factors), bool), self.guess)
-        taken, estimate = self._prune(taken, estimate)
+        taken, estimate = self.prune(taken, estimate)
         taken, estimate = self._grow(taken, estimate)
         return {self.indices[k] for k in np.flatnonzero(taken)}, estimate
 
@@ -120,7 +120,7 @@ class Search:
                 graph, estimate, taken[best] = trial, solved, True
         return taken, estimate
 
-    def _prune(self, taken: np.ndarray, estimate: gtsam.Values) -> Tuple[np.ndarray, gtsam.Values]:
+    def prune(self, taken: np.ndarray, estimate: gtsam.Values) -> Tuple[np.ndarray, gtsam.Values]:
         """Each taken one, the farthest from the estimate first, leaves where the cost falls
         without it (an outlier the early map let in bends the map away from true ones)."""
         cost = self.cost(estimate)
