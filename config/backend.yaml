@@ -142,7 +142,9 @@
       scale_prior_dof: 5.0
       # [ro] consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling
       noise_scale: 1.0
-      # [ro] consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))
+      # [ro] consensus: at the end of the stream an accepted loop closure whose chi2 exceeds the soften_quantile of chi2(dof) gets a Huber kernel (k = its square root)
       soften: true
+      # [ro] consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6)
+      soften_quantile: 0.85
       # [ro] consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it
       search: true

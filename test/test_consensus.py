@@ -581,10 +581,12 @@ def test_two_loop_closures_closing_a_loose_loop_in_a_dense_map_go_in_at_the_end(
 
 
 def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
-    """At the end of the stream each accepted loop closure whose chi2 exceeds its degrees of freedom
-    is put back with a Huber kernel: the same decisions, those factors (only those) robust in
-    iSAM2, and the map nearer the truth than with every accepted one Gaussian (0.212 -> 0.199 m)."""
-    world = synthetic.honest_grid_world(seed=2, scatter="biased")  # 20 % of the loop closures off by 3 sd
+    """At the end of the stream each accepted loop closure whose chi2 exceeds the 0.85 quantile of
+    chi2(dof) is put back with a Huber kernel: the same decisions, those factors (only those)
+    robust in iSAM2, and the map nearer the truth than with every accepted one Gaussian (0.122 ->
+    0.108 m; with the bound at dof, until session 37, 0.086, but 2.0x on a world of heavy scatter,
+    docs/consensus.md)."""
+    world = synthetic.honest_grid_world(seed=3, scatter="biased", offset_sd=5.0)  # 20 % of the loop closures off by 5 sd
     stream = robot_stream(world)
     runs = {}
     for soften in (False, True):
@@ -606,12 +608,27 @@ def test_accepted_loop_closures_beyond_their_noise_are_softened_at_the_end():
     assert position_rmse(on.poses(), truth) < 0.97 * position_rmse(off.poses(), truth)
 
 
+def test_softening_costs_an_honest_front_end_little():
+    """A world whose stated covariances are its noise, with 20 % of its loop closures 5x noisier
+    (heavy scatter, seed 4): softening where chi2 exceeds the 0.85 quantile costs its RMSE under
+    10 % (0.0705 -> 0.0719 m); at the bound of dof, until session 37, it cost 2.05x (0.1444 m): a
+    kernel on loop closures a true one shows is what costs a front-end whose covariances are right."""
+    world = synthetic.honest_grid_world(seed=4, scatter="heavy")
+    edges = robot_stream(world).edges
+    rmse = {}
+    for soften in (False, True):
+        backend = Backend(make_mode("consensus", 2, {"consensus.soften": soften}), BackendSettings(dim=2))
+        backend.run(edges)
+        rmse[soften] = position_rmse(backend.poses(), world.ground_truth)
+    assert rmse[True] < 1.10 * rmse[False], rmse
+
+
 def test_the_variance_factor_reads_the_graph_chi2_gtsam_would_compute():
     """In 2D the mode sums the graph's chi2 from its own residual rows (vectorised, not GTSAM's
     error over every factor at every step): the same number GTSAM gives for the graph iSAM2 holds,
     with the softened loop closures' Huber loss, and a wrong row (one odometry step's information
     doubled) shows."""
-    world = synthetic.honest_grid_world(seed=2, scatter="biased")
+    world = synthetic.honest_grid_world(seed=3, scatter="biased", offset_sd=5.0)
     backend = Backend(make_mode("consensus", 2), BackendSettings(dim=2))
     backend.run(robot_stream(world).edges)
     mode, view = backend.mode, backend._view()

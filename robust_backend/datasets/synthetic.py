@@ -213,12 +213,12 @@ def grid_world(
 
 
 
-def honest_grid_world(seed: int = 0, scatter: str = "none", share: float = 0.2) -> Dataset:
+def honest_grid_world(seed: int = 0, scatter: str = "none", share: float = 0.2, offset_sd: float = 3.0) -> Dataset:
     """:func:`grid_world` whose stated covariances are its noise (honest, where the benchmark sets
     state about 40 times it), with ``share`` of its loop closures scattered beyond that noise, as a
-    real front-end's are: ``"heavy"`` 5x noisier, ``"biased"`` off by 3 sd along x of their frame
-    (``"none"``: all as measured). For what a kernel costs a user whose covariances are right
-    (benchmarks/soften.py, test_consensus's soften test)."""
+    real front-end's are: ``"heavy"`` 5x noisier, ``"biased"`` off by ``offset_sd`` sd along x of
+    their frame (``"none"``: all as measured). For what a kernel costs a user whose covariances are
+    right (benchmarks/soften.py, test_consensus's soften test)."""
     if scatter not in ("none", "heavy", "biased"):
         raise ValueError(f"scatter is none, heavy or biased, got {scatter!r}")
     information = 1.0 / GRID_SIGMA ** 2
@@ -231,7 +231,7 @@ def honest_grid_world(seed: int = 0, scatter: str = "none", share: float = 0.2) 
                 truth = world.ground_truth[e.source].between(world.ground_truth[e.target])
                 e = replace(e, measurement=_noisy(rng, truth, [5 * GRID_SIGMA] * 3))
             else:
-                e = replace(e, measurement=e.measurement.compose(gtsam.Pose2(3 * GRID_SIGMA, 0.0, 0.0)))
+                e = replace(e, measurement=e.measurement.compose(gtsam.Pose2(offset_sd * GRID_SIGMA, 0.0, 0.0)))
         edges.append(e)
     return replace(world, edges=edges)
 

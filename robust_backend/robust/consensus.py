@@ -34,8 +34,9 @@ them). Each update, for the loop closures whose keyframes are folded:
    that no accepted one crosses yet form one group, open until a set of it goes in (the one-step
    guess is decided only by it); their cycles go along the map's paths on either side.
 8. **soften**: when nothing is left to decide at the end of the stream, each accepted loop closure
-   whose chi2 at the estimate exceeds its degrees of freedom is put back with GTSAM's Huber
-   kernel (``consensus.soften``): a noisy true one bends the map less; the decisions stay.
+   whose chi2 at the estimate exceeds the ``consensus.soften_quantile`` (0.85) of chi2(dof) is put
+   back with GTSAM's Huber kernel at k = that bound's square root (``consensus.soften``): a noisy
+   true one bends the map less; the decisions stay.
 9. **one keyframe**: at the end, rejected loop closures of different groups that put one keyframe at
    the same place (pairwise cycles through the map's path between their other ends) go in
    together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
@@ -101,6 +102,7 @@ DEFAULTS: Dict[str, Any] = {
     "consensus.scale_prior_dof": 5.0,
     "consensus.noise_scale": 1.0,
     "consensus.soften": True,
+    "consensus.soften_quantile": 0.85,
     "consensus.search": True,
 }
 #: The parameter table's descriptions (docs/parameters.md; parameters.py reads them).
@@ -114,7 +116,8 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.run_support": "consensus: members one revisit's consistent set needs to pass against a loose map path (loose_support while the stream shows over 3 rejected loop closures per accepted one)",
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
     "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
-    "consensus.soften": "consensus: at the end of the stream an accepted loop closure whose chi2 exceeds its degrees of freedom gets a Huber kernel (k = sqrt(dof))",
+    "consensus.soften": "consensus: at the end of the stream an accepted loop closure whose chi2 exceeds the soften_quantile of chi2(dof) gets a Huber kernel (k = its square root)",
+    "consensus.soften_quantile": "consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6)",
     "consensus.search": "consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it",
 }
 _VALIDATORS = {
@@ -128,6 +131,7 @@ _VALIDATORS = {
     "consensus.scale_prior_dof": lambda k, v: P.number(k, v, low=0.0, low_open=True),
     "consensus.noise_scale": lambda k, v: P.number(k, v, low=0.0, low_open=True, high=1e6),
     "consensus.soften": P.boolean,
+    "consensus.soften_quantile": lambda k, v: P.number(k, v, low=0.5, high=1.0, high_open=True),
     "consensus.search": P.boolean,
 }
 #: A group spans at most this many windows at each end (a longer revisit becomes several groups;
@@ -289,7 +293,9 @@ class ConsensusMode(RobustMode):
         self.dof = tangent_dim(dim)
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
-        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.dof))  # _soften's kernel
+        #: _soften: the chi2 above which an accepted loop closure gets a kernel, and that kernel
+        self.soften_bound = chi2_quantile(self.config["consensus.soften_quantile"], self.dof)
+        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.soften_bound))
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -430,11 +436,13 @@ class ConsensusMode(RobustMode):
         return len(self._links), len(view.odometry)
 
     def _soften(self, view: GraphView) -> Selection:
-        """Nothing left to decide: each accepted loop closure whose chi2 at the estimate exceeds its
-        degrees of freedom (what a true one shows on average at the stated noise) is put back with
-        GTSAM's Huber kernel at k = sqrt(dof), so that a noisy true one bends the map less: real
-        front-ends' loop closures scatter beyond their stated covariance (Bicocca's 41 mean 1.654
-        -> 1.631 m). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
+        """Nothing left to decide: each accepted loop closure whose chi2 at the estimate exceeds
+        ``soften_bound`` (the 0.85 quantile of chi2(dof), 5.32 at 3 dof) is put back with GTSAM's
+        Huber kernel at k = its square root, so that a noisy true one bends the map less: real
+        front-ends' loop closures scatter beyond their stated covariance (Bicocca's 41 mean 1.654 ->
+        1.631 m with the bound at dof, session 24). The bound at dof softened a true run of
+        Bovisa-06 that the map needs (3.34 -> 4.04 m); at 0.85 Bovisa-06 3.92, Bicocca 1.638, Bovisa-04 2.90 (2.83)
+        (session 37, docs/consensus.md). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
         with honest covariances, docs/consensus.md). Those within keep their Gaussian factor (the
         benchmark sets state covariances far above their noise: there only an accepted outlier is
         beyond); each round the ones the moved estimate puts beyond, until none. A live node's
@@ -443,7 +451,7 @@ class ConsensusMode(RobustMode):
         if not todo:
             return Selection()
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
-        soft = [i for i, c in zip(todo, chi2) if c > self.dof]
+        soft = [i for i, c in zip(todo, chi2) if c > self.soften_bound]
         self._soft.update(soft)
         if soft:  # a kernel loosens the map: the marginals last asked no longer bound the next ones
             self._last_relative.clear()
