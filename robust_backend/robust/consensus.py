@@ -441,9 +441,11 @@ class ConsensusMode(RobustMode):
         Huber kernel at k = its square root, so that a noisy true one bends the map less: real
         front-ends' loop closures scatter beyond their stated covariance (Bicocca's 41 mean 1.654 ->
         1.631 m with the bound at dof, session 24). The bound at dof softened a true run of
-        Bovisa-06 that the map needs (3.34 -> 4.04 m); at 0.85 Bovisa-06 3.92, Bicocca 1.638, Bovisa-04 2.90 (2.83)
-        (session 37, docs/consensus.md). Huber is convex: none is switched off (DCS at Phi = dof did that on a grid
-        with honest covariances, docs/consensus.md). Those within keep their Gaussian factor (the
+        Bovisa-06 that the map needs (3.34 -> 4.04 m) and true ones a front-end with honest
+        covariances shows every other time (2.05x on a grid of heavy scatter); at 0.85 Bovisa-06
+        3.92, Bicocca 1.638, Bovisa-04 2.90 (2.83), that grid 1.02x (session 37, docs/consensus.md).
+        Huber is convex: none is switched off (DCS at Phi = dof did that on a grid with honest
+        covariances, docs/consensus.md). Those within keep their Gaussian factor (the
         benchmark sets state covariances far above their noise: there only an accepted outlier is
         beyond); each round the ones the moved estimate puts beyond, until none. A live node's
         idle flush softens too; the variance factor then reads their Huber loss."""
