@@ -49,8 +49,8 @@ def _noisy(
 
 
 def _chain(num_poses: int, odometry: List[Edge]) -> Dict[int, Pose]:
-    """Dead reckoning from pose 0 = identity (the ``initial`` of every synthetic world)."""
-    poses: Dict[int, Pose] = {0: gtsam.Pose2()}
+    """Dead reckoning from pose 0 = identity (the ``initial`` of every synthetic world, 2D or 3D)."""
+    poses: Dict[int, Pose] = {0: type(odometry[0].measurement)()}
     for e in odometry:
         poses[e.target] = poses[e.source].compose(e.measurement)
     assert len(poses) == num_poses
@@ -254,9 +254,7 @@ def helix_world(num_poses: int = 60, seed: int = 3) -> Dataset:
         return truth[i].between(truth[j]).compose(gtsam.Pose3.Expmap(rng.normal(0.0, 1.0, 6) * sigma))
 
     edges = [Edge(i, i + 1, measured(i, i + 1), info, EdgeKind.ODOMETRY) for i in range(num_poses - 1)]
-    initial: Dict[int, Pose] = {0: truth[0]}
-    for e in edges:
-        initial[e.target] = initial[e.source].compose(e.measurement)
+    initial = _chain(num_poses, edges)
     edges += [Edge(j - per_turn, j, measured(j - per_turn, j), info, EdgeKind.LOOP_CLOSURE)
               for j in range(per_turn, num_poses, 3)]
     return Dataset("helix", 3, edges, initial, dict(enumerate(truth)), True)
