@@ -998,6 +998,36 @@ def test_softening_at_the_end_lets_the_end_steps_look_again(monkeypatch):
     assert mode._state[0] is State.ACCEPTED
 
 
+def test_a_rejected_loop_closure_its_accepted_twin_agrees_with_goes_in_at_the_end():
+    """At the end a rejected loop closure between the same two keyframes as an accepted one goes in
+    where the two measurements agree, however far the map is from it (cubicle's 7447 across an
+    odometry gap: 0.085 from its accepted twin, 6346 from the final map; x3.37 of the optimum
+    without it); one its twin contradicts, or one between other keyframes, stays rejected."""
+    from robust_backend.core.edges import Edge, EdgeKind
+    from robust_backend.robust.base import GraphView, LoopClosure
+
+    mode = _mode_on_a_chain()
+    estimate = gtsam.Values()
+    for k in range(80):
+        estimate.insert(mode.chain.keys[k], gtsam.Pose2(float(k), 0.0, 0.0))
+    loose = np.diag([1 / 0.5 ** 2, 1 / 0.5 ** 2, 1 / 0.01 ** 2])   # the twin: 0.5 m along x and y
+    precise = np.diag([1e8, 1e8, 1e8])                                # 0.1 mm
+    loops = [(10, 60, 0.3, loose), (60, 10, 0.3, precise), (10, 60, -2.0, precise), (11, 60, 0.3, precise)]
+    for index, (a, b, offset, info) in enumerate(loops):
+        # 0.3 m sideways off the estimate, as its twin says; 60 -> 10 the same step travelled back
+        step = gtsam.Pose2(50.0, offset, 0.0) if a < b else gtsam.Pose2(50.0, offset, 0.0).inverse()
+        mode._add(LoopClosure(index, Edge(a, b, step, info, EdgeKind.LOOP_CLOSURE)))
+        mode._reject(index)
+    mode._accept(0)
+    mode._in_graph.add(0)
+    view = GraphView(odometry=[], estimate=estimate, loop_closures={}, newest_keyframe=79)
+    assert mode.residuals.chi2_rows(estimate, [mode.residuals.row_of[1]])[0] > 1e6  # the map rejects it
+    assert mode._twins_final(view) == [1]
+    assert mode._state[1] is State.ACCEPTED and mode.stats.twins == 1
+    assert mode._state[2] is State.REJECTED and mode._state[3] is State.REJECTED  # 2.3 m off its twin (chi2 21); other keyframes
+    assert mode._twins_final(view) == []  # the same accepted set: not again
+
+
 @pytest.mark.parametrize("crowded", [False, True])
 def test_alone_again_where_rejected_ones_are_sparse_looks_along_the_map_and_near_the_bound(monkeypatch, crowded):
     """Where the rejected loop closures are sparse over the keyframe pairs (SPARSE_BOX), alone

@@ -43,7 +43,8 @@ them). Each update, for the loop closures whose keyframes are folded:
 10. **alone again**: at the end, a rejected loop closure near the estimate takes the singles' test
    again against the final map (a revisit expired alone against a map later loops tightened);
    where rejected ones are sparse, also one near along the map's least uncertain path, and one
-   over a long loop at NEAR_MISS times the bound.
+   over a long loop at NEAR_MISS times the bound; and one between the same two keyframes as an
+   accepted one whose measurement it agrees with (its twin vouches for it).
 11. **sparse runs**: at the end, rejected revisits each alone in its group that follow one another
    at one span or one sum (travelled back), ends within RUN_GAP keyframes, go in as one revisit's
    set (a revisit whose loop closures come every 15 - 50 keyframes never shares a group).
@@ -277,6 +278,7 @@ class Stats:
     final_singles: int = 0  # rejected loop closures taken alone at the end against a tight final map (_singles_final)
     runs: int = 0  # loop closures taken at the end as a sparse run of lone ones (_runs_final)
     pairs: int = 0  # loop closures taken at the end two by two, a closed group one short of support (_pairs_final)
+    twins: int = 0  # rejected loop closures taken at the end beside an accepted one between the same keyframes (_twins_final)
     revisit_noise: float = 0.0  # variance factor the revisits' own cycles show, lower quartile (0: not measured yet)
     searched: int = 0  # best-first searches run at the end (_search)
     search_taken: int = 0  # of which the set replaced the accepted one
@@ -468,7 +470,8 @@ class ConsensusMode(RobustMode):
         taken = self._singles(view, final) + self._sets(view, final)
         if final and not (agreed or taken):
             taken = (self._revisit(view) or self._singles_final(view) or self._runs_final(view)
-                     or self._lone_final(view) or self._pairs_final(view) or self._shared_final(view))
+                     or self._lone_final(view) or self._pairs_final(view) or self._shared_final(view)
+                     or self._twins_final(view))
         if self._audited != self._version:
             self._audit()
             self._audited = self._version
@@ -1093,6 +1096,32 @@ class ConsensusMode(RobustMode):
             self.stats.shared += len(best)
             return best
         return []
+
+    def _twins_final(self, view: GraphView) -> List[int]:
+        """End of the stream, nothing else to take: a rejected loop closure between the same two
+        keyframes as an accepted one goes in where the two measurements agree (their difference's
+        chi2, both covariances, within the bound): its twin vouches for it, whatever the map says.
+        A loop closure precise along axes its twin is loose on fails the map by far more than it
+        fails its twin: cubicle's 7447 (3701 -> 3703, across an odometry gap, information 4e5 -
+        7e8) is 0.085 from its accepted twin 7446 (information <= 4e6) and 6346 from a final map
+        3 - 9 cm off its twin's loose axes; left out, the objective is x3.37 of the optimum (session
+        38). Not gated by the outlier odds: one that agrees with an accepted measurement of the same
+        step says nothing new. Once per accepted set."""
+        if not self._first_look("twins"):
+            return []
+        accepted: Dict[Tuple[int, int], List[int]] = {}
+        for index in sorted(self._in_graph):
+            link = self._links[index]
+            accepted.setdefault((link.source, link.target), []).append(index)
+        bound = self.single_bound * self._scale
+        taken = []
+        for index in sorted(self._rejected):
+            link = self._links[index]
+            if any(self._pair_chi2(index, twin) <= bound for twin in accepted.get((link.source, link.target), [])):
+                self._accept(index)
+                taken.append(index)
+        self.stats.twins += len(taken)
+        return taken
 
     def _toward(self, index: int, keyframe: int) -> Link:
         """A loop closure as the step from its other end to ``keyframe``."""
