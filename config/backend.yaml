@@ -144,7 +144,7 @@
       noise_scale: 1.0
       # [ro] consensus: at the end of the stream an accepted loop closure whose chi2 exceeds the soften_quantile of chi2(dof) gets a Huber kernel (k = its square root)
       soften: true
-      # [ro] consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6)
+      # [ro] consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6; times the variance factor where noise_scale lets it above 1)
       soften_quantile: 0.85
       # [ro] consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it
       search: true

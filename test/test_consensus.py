@@ -261,6 +261,8 @@ def test_covariances_stated_too_small_are_reported_and_noise_scale_takes_them(ca
     assert len(warnings) == 1, warnings
     backend, true, taken, false = _consensus_run(world, {"consensus.noise_scale": noise})
     assert taken == true and false == 0
+    # softened beyond the 0.85 quantile at that noise, not at the stated one (which all are beyond)
+    assert backend.mode.stats.softened <= 0.3 * true, backend.mode.stats.softened
     clean = Backend(make_mode("gauss", 2, {}), BackendSettings(dim=2))
     clean.run(robot_stream(_overconfident_grid(0)).edges)
     truth = world.ground_truth

@@ -36,7 +36,8 @@ them). Each update, for the loop closures whose keyframes are folded:
 8. **soften**: when nothing is left to decide at the end of the stream, each accepted loop closure
    whose chi2 at the estimate exceeds the ``consensus.soften_quantile`` (0.85) of chi2(dof) is put
    back with GTSAM's Huber kernel at k = that bound's square root (``consensus.soften``): a noisy
-   true one bends the map less; the decisions stay.
+   true one bends the map less; the decisions stay. Bound and kernel are at the variance factor
+   where ``consensus.noise_scale`` lets it above 1.
 9. **one keyframe**: at the end, rejected loop closures of different groups that put one keyframe at
    the same place (pairwise cycles through the map's path between their other ends) go in
    together, ``consensus.min_support`` of them: that keyframe's own odometry is off.
@@ -118,7 +119,7 @@ DESCRIPTIONS: Dict[str, str] = {
     "consensus.scale_prior_dof": "consensus: degrees of freedom at 1 in the variance factor the tests scale their bounds by",
     "consensus.noise_scale": "consensus: the front-ends' covariances are this many times too small (variance; 1: as stated); the variance factor's ceiling",
     "consensus.soften": "consensus: at the end of the stream an accepted loop closure whose chi2 exceeds the soften_quantile of chi2(dof) gets a Huber kernel (k = its square root)",
-    "consensus.soften_quantile": "consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6)",
+    "consensus.soften_quantile": "consensus: the chi2 quantile above which soften puts a Huber kernel on an accepted loop closure (0.85: 5.32 at 3 dof, 9.45 at 6; times the variance factor where noise_scale lets it above 1)",
     "consensus.search": "consensus: at the end of the stream, where the accepted set contradicts itself in a graph of at most 1000 keyframes, a best-first search from the odometry may replace it",
 }
 _VALIDATORS = {
@@ -296,8 +297,10 @@ class ConsensusMode(RobustMode):
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
         #: _soften: the chi2 above which an accepted loop closure gets a kernel, and that kernel
+        #: (both fixed at the first softening, where covariances stated too small scale them)
         self.soften_bound = chi2_quantile(self.config["consensus.soften_quantile"], self.dof)
         self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.soften_bound))
+        self._soften_scaled = False
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -450,10 +453,20 @@ class ConsensusMode(RobustMode):
         covariances, docs/consensus.md). Those within keep their Gaussian factor (the
         benchmark sets state covariances far above their noise: there only an accepted outlier is
         beyond); each round the ones the moved estimate puts beyond, until none. A live node's
-        idle flush softens too; the variance factor then reads their Huber loss."""
+        idle flush softens too; the variance factor then reads their Huber loss. Where the
+        variance factor is above 1 (``consensus.noise_scale``: the user says the covariances are
+        that many times too small) bound and kernel are at that noise, as every other test's bound
+        (sphere_bignoise at noise_scale 75: x1.499 of its optimum with the stated bound, every
+        loop closure beyond it; x1.051 unsoftened); fixed at the first softening, so every
+        softened factor has the one kernel."""
         todo = sorted(i for i in self._in_graph if i not in self._soft)
         if not todo:
             return Selection()
+        if not self._soften_scaled:
+            self._soften_scaled = True
+            if self._scale > 1.0:
+                self.soften_bound *= self._scale
+                self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.soften_bound))
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
         soft = [i for i, c in zip(todo, chi2) if c > self.soften_bound]
         self._soft.update(soft)
