@@ -1117,9 +1117,9 @@ class ConsensusMode(RobustMode):
         A loop closure precise along axes its twin is loose on fails the map by far more than it
         fails its twin: cubicle's 7447 (3701 -> 3703, across an odometry gap, information 4e5 -
         7e8) is 0.085 from its accepted twin 7446 (information <= 4e6) and 6346 from a final map
-        3 - 9 cm off its twin's loose axes; left out, the objective is x3.37 of the optimum (session
-        38). Not gated by the outlier odds: one that agrees with an accepted measurement of the same
-        step says nothing new. Once per accepted set."""
+        2 - 7 cm / rad off along its twin's loose axes; left out, the objective is x3.37 of the
+        optimum (session 38). Not gated by the outlier odds: one that agrees with an accepted
+        measurement of the same step says nothing new. Once per accepted set."""
         if not self._first_look("twins"):
             return []
         accepted: Dict[Tuple[int, int], List[int]] = {}
