@@ -296,11 +296,11 @@ class ConsensusMode(RobustMode):
         self.dof = tangent_dim(dim)
         self.quantile = self.config["consensus.quantile"]
         self.single_bound = chi2_quantile(self.quantile, self.dof)
-        #: _soften: the chi2 above which an accepted loop closure gets a kernel, and that kernel
-        #: (both fixed at the first softening, where covariances stated too small scale them)
+        #: _soften: the chi2 above which an accepted loop closure gets a kernel at the stated noise;
+        #: the bound at the variance factor and its kernel are fixed at the first softening
         self.soften_bound = chi2_quantile(self.config["consensus.soften_quantile"], self.dof)
-        self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.soften_bound))
-        self._soften_scaled = False
+        self._soft_bound: Optional[float] = None
+        self._huber: Optional[gtsam.noiseModel.mEstimator.Huber] = None
         self.agree_bound = self.config["consensus.agree_scale"] * self.single_bound
         #: a loop closure spanning more keyframes than this is a revisit; within it, a short loop
         self.reach = 2 * self.config["consensus.window"]
@@ -462,13 +462,11 @@ class ConsensusMode(RobustMode):
         todo = sorted(i for i in self._in_graph if i not in self._soft)
         if not todo:
             return Selection()
-        if not self._soften_scaled:
-            self._soften_scaled = True
-            if self._scale > 1.0:
-                self.soften_bound *= self._scale
-                self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self.soften_bound))
+        if self._soft_bound is None:
+            self._soft_bound = self.soften_bound * max(1.0, self._scale)
+            self._huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(self._soft_bound))
         chi2 = self.residuals.chi2_rows(view.estimate, [self.residuals.row_of[i] for i in todo])
-        soft = [i for i, c in zip(todo, chi2) if c > self.soften_bound]
+        soft = [i for i, c in zip(todo, chi2) if c > self._soft_bound]
         self._soft.update(soft)
         if soft:  # a kernel loosens the map: the marginals last asked no longer bound the next ones
             self._last_relative.clear()
@@ -529,6 +527,11 @@ class ConsensusMode(RobustMode):
             if index in self._soft:  # the kernel's own loss (a few hundred at most, at the end)
                 loops[n] = 2.0 * self._huber.loss(math.sqrt(loops[n]))
         return chi2 + float(np.sum(loops))
+
+    @property
+    def _bound(self) -> float:
+        """The single bound at the current variance factor: what every chi2 test here compares with."""
+        return self.single_bound * self._scale
 
     def _scale_known(self) -> bool:
         """The variance factor rests on the graph (the accepted loop closures' redundancy reached
@@ -666,7 +669,7 @@ class ConsensusMode(RobustMode):
                 continue
             head = odometry(self.chain, touched[k], link.target)[1]
             error = self._error(link, read)
-            if float(error @ np.linalg.solve(scale * link.covariance + head, error)) <= self.single_bound * self._scale:
+            if float(error @ np.linalg.solve(scale * link.covariance + head, error)) <= self._bound:
                 agreed.append(index)
         for index in agreed:
             self._accept(index)
@@ -782,7 +785,7 @@ class ConsensusMode(RobustMode):
         """The clique a set that large would hold by chance: 2 log n / log(1/p) + 1 for n members
         whose pairs (those not both in ``clique``) pass the cycle test at the rate p (the clique
         number of a random graph), at least ``consensus.loose_support``."""
-        bound = self.single_bound * self._scale
+        bound = self._bound
         tested = passed = 0
         for a, i in enumerate(pool):
             for j in pool[a + 1:]:
@@ -1100,7 +1103,7 @@ class ConsensusMode(RobustMode):
             members = at[keyframe]
             if len({self._group_of[i].id for i in members}) < 2:
                 continue  # one revisit's run: its group's set test decided it
-            bound = self.single_bound * self._scale
+            bound = self._bound
             best = consistent_set(members, lambda i, j: self._shared_pair_chi2(keyframe, i, j) <= bound)
             if len(best) < support or len({self._group_of[i].id for i in best}) < 2:
                 continue
@@ -1126,7 +1129,7 @@ class ConsensusMode(RobustMode):
         for index in sorted(self._in_graph):
             link = self._links[index]
             accepted.setdefault((link.source, link.target), []).append(index)
-        bound = self.single_bound * self._scale
+        bound = self._bound
         taken = []
         for index in sorted(self._rejected):
             link = self._links[index]
@@ -1155,7 +1158,7 @@ class ConsensusMode(RobustMode):
         map's least uncertain paths (through odometry alone, hundreds of steps, random outliers
         passed: 2 of 100 went in on the grid world of test_gaps)."""
         pair = self._gap_pair_chi2 if gap else self._pair_chi2
-        return consistent_set(indices, lambda i, j: pair(i, j) <= self.single_bound * self._scale)
+        return consistent_set(indices, lambda i, j: pair(i, j) <= self._bound)
 
     def _gap_pair_chi2(self, i: int, j: int) -> float:
         """The cycle chi2 of two loop closures across a gap, each side along the map's path."""
@@ -1356,7 +1359,7 @@ class ConsensusMode(RobustMode):
         link = self._links[index]
         path = self.paths.relative(link.source, link.target)[1]
         read = self._reader(estimate)
-        return bool(self._passing([index], path, read, self.single_bound * self._scale))
+        return bool(self._passing([index], path, read, self._bound))
 
     def _step_length(self) -> float:
         """Median translation of one odometry edge over the newest 1000 (the unit of
@@ -1396,7 +1399,7 @@ class ConsensusMode(RobustMode):
         for _ in range(MAX_CONFLICTS + 1):
             pose, covariance, groups = self.paths.relative(rep.source, rep.target, set(excluded))
             passed = [i for i in members
-                      if self._against(self._links[i], rep, pose, covariance) <= self.single_bound * self._scale]
+                      if self._against(self._links[i], rep, pose, covariance) <= self._bound]
             loose = self._loose(covariance)
             # revoking takes more than accepting: against a loose path, twice the loose support
             need = 2 * self.config["consensus.loose_support"] if loose else self.config["consensus.min_support"]
@@ -1427,7 +1430,7 @@ class ConsensusMode(RobustMode):
         pose, covariance, _ = self.paths.relative(rep.source, rep.target, set(excluded))
         if self._loose(covariance):
             return False
-        passed = sum(self._against(self._links[i], rep, pose, covariance) <= self.single_bound * self._scale
+        passed = sum(self._against(self._links[i], rep, pose, covariance) <= self._bound
                      for i in members)
         return 2 * passed > len(members)
 
@@ -1443,7 +1446,7 @@ class ConsensusMode(RobustMode):
             pose, covariance, via = self.paths.relative(rep.source, rep.target, {group.id})
             if not via or any(len(self._groups[gid].accepted) <= len(members) for gid in via):
                 continue
-            failed = sum(self._against(self._links[i], rep, pose, covariance) > self.single_bound * self._scale
+            failed = sum(self._against(self._links[i], rep, pose, covariance) > self._bound
                          for i in members)
             if 2 * failed > len(members):
                 self.stats.audited += 1
